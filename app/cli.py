@@ -1,0 +1,77 @@
+"""The `diffcontrol` command line.
+
+Each subcommand lives in its own module of `app/` with two functions, `add_arguments(parser)`
+and `run(args) -> int`. Those modules import only the standard library at the top and load
+torch, MuJoCo or viser inside `run`, so `--help` is quick and `collect` never loads torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("app.demo", "start the viser web app at localhost"),
+    "collect": ("app.collect", "record scripted-expert demonstrations into a zarr dataset"),
+    "train": ("app.train", "train a policy on a task's dataset (resumable)"),
+    "eval": ("app.evaluate", "evaluate a trained policy; --json prints one JSON object last"),
+    "bench": ("app.bench", "measure policy latency and simulation speed on this machine"),
+}
+
+
+class CliError(Exception):
+    """A bad input the user can fix; printed as one line, exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="diffcontrol",
+        description="Diff-Control: a stateful diffusion policy, its baselines, simulated UR5e "
+        "tasks and a browser demo.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            p.set_defaults(_missing=module_name)
+            continue
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def _is_user_error(exc: BaseException) -> bool:
+    from policy.errors import PolicyError
+    from scenes.errors import SceneError
+
+    return isinstance(exc, CliError | PolicyError | SceneError)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_missing", None):
+        print(f"diffcontrol {args.command}: not built yet ({args._missing} is missing)",
+              file=sys.stderr)
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except Exception as exc:
+        if not _is_user_error(exc):
+            raise
+        print(f"diffcontrol {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"diffcontrol {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,102 @@
+"""Configuration shared by every method: what the task looks like to a policy.
+
+A `PolicyConfig` describes the observation and action spaces, the window the policy predicts
+and how much of it is executed. Method-specific settings (network widths, diffusion schedule,
+...) live in `method_options` and are parsed by the method's own dataclass, so one JSON file
+describes any checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from policy.errors import ConfigError
+
+METHODS = ("diff_control", "diffusion_policy", "image_bc", "modattn", "bcz_lstm")
+TASKS = ("cosine", "duck", "drum")
+
+
+@dataclass
+class PolicyConfig:
+    """What a policy sees and does.
+
+    Attributes:
+        method: one of `METHODS`.
+        task: one of `TASKS`.
+        action_dim: A, the size of one action (7 for the arm: x, y, z, roll, pitch, yaw,
+            gripper; 1 for the cosine toy).
+        window: W, the number of future actions predicted at once, the window a_[W_t].
+        execution_horizon: h, how many actions of each window are executed before the policy
+            is called again. The previous window a_[W_{t-h}] that conditions Diff-Control is
+            the one generated h steps earlier.
+        state_dim: S, the size of the low-dimensional observation (the cosine value y_t, or
+            the end-effector pose); 0 for none.
+        image_size: side of the square RGB camera image the policy sees; None for no image.
+        lang_dim: size of the frozen sentence embedding of the instruction; None for none.
+        embedding_model: name of the frozen text encoder that made the embeddings.
+        vision_width: channels of the first ResNet stage (64 is ResNet-18; smaller trains
+            faster on a CPU).
+        method_options: settings read by the method's own config dataclass.
+    """
+
+    method: str
+    task: str
+    action_dim: int
+    window: int = 24
+    execution_horizon: int = 12
+    state_dim: int = 0
+    image_size: int | None = None
+    lang_dim: int | None = None
+    embedding_model: str | None = None
+    vision_width: int = 32
+    method_options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(
+                f"Unknown method {self.method!r}; expected one of {', '.join(METHODS)}."
+            )
+        if self.task not in TASKS:
+            raise ConfigError(f"Unknown task {self.task!r}; expected one of {', '.join(TASKS)}.")
+        for name in ("action_dim", "window", "execution_horizon"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"`{name}` should be a positive integer. Got {name}={value!r}.")
+        if self.execution_horizon > self.window:
+            raise ConfigError(
+                "The execution horizon cannot exceed the window it is taken from. Got "
+                f"execution_horizon={self.execution_horizon}, window={self.window}."
+            )
+        if self.state_dim < 0:
+            raise ConfigError(f"`state_dim` should be >= 0. Got state_dim={self.state_dim}.")
+        if self.image_size is not None and self.image_size < 16:
+            raise ConfigError(
+                f"`image_size` should be at least 16 pixels. Got image_size={self.image_size}."
+            )
+        if self.state_dim == 0 and self.image_size is None and self.lang_dim is None:
+            raise ConfigError("A policy needs an observation: set state_dim, image_size or lang_dim.")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"Unknown policy config fields: {', '.join(unknown)}.")
+        return cls(**data)
+
+
+def options_from_dict(cls: type, data: dict[str, Any], method: str) -> Any:
+    """Build a method's options dataclass from `method_options`, rejecting unknown keys."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(
+            f"Unknown option(s) for method {method!r}: {', '.join(unknown)}. "
+            f"Known: {', '.join(sorted(known))}."
+        )
+    return cls(**data)
