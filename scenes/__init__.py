@@ -2,3 +2,44 @@
 
 This package never imports torch; what it exchanges with `policy` is numpy arrays.
 """
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+
+from scenes.config import TASKS, TaskConfig, task_config
+from scenes.errors import SceneError
+from scenes.experts import expert
+
+__all__ = ["TASKS", "TaskConfig", "expert", "make", "task_config"]
+
+
+def make(task: str, image_size: int = 96, **options: Any) -> gymnasium.Env:
+    """A gymnasium.Env for "duck" or "drum".
+
+    Args:
+        task: "duck" (Duck Scoop) or "drum" (Drum Beats).
+        image_size: side of the square camera image (96 by default, 224 as in the paper).
+        **options: `camera=False` skips rendering (all-zero images);
+            `render_mode="rgb_array"` makes `env.render()` return the camera image.
+    """
+    if task == "duck":
+        from scenes.duck import DuckEnv
+
+        env_cls = DuckEnv
+    elif task == "drum":
+        from scenes.drum import DrumEnv
+
+        env_cls = DrumEnv
+    else:
+        raise SceneError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
+    allowed = {"camera", "render_mode"}
+    unknown = set(options) - allowed
+    if unknown:
+        raise SceneError(
+            f"Unknown option(s) {', '.join(sorted(unknown))} for scenes.make; "
+            f"expected {', '.join(sorted(allowed))}."
+        )
+    return env_cls(image_size=image_size, **options)

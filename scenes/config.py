@@ -1,0 +1,104 @@
+"""Per-task settings shared by the environments, the experts, the datasets and the policies.
+
+`W` (the window) and `h` (the execution horizon) are named here once, with their meaning. Why
+the drum uses W = 16, h = 8 is explained in docs/scenes.md ("Why the drum needs state").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from scenes.errors import SceneError
+
+TASKS = ("duck", "drum")
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """What a task looks like to a policy and to the collector.
+
+    Attributes:
+        task: "duck" or "drum".
+        window: W, the number of future actions a policy predicts at once (divisible by 4,
+            because the temporal U-Net halves it twice).
+        execution_horizon: h, how many actions of each window are executed before the next
+            window is generated; Diff-Control conditions on the window made h steps earlier,
+            which covers absolute steps [t - h, t - h + W).
+        max_episode_steps: control steps before an episode is truncated ("time limit").
+        control_hz: rate of the actions (10 Hz).
+        physics_hz: rate of the MuJoCo step (500 Hz).
+        default_episodes: how many expert demonstrations `diffcontrol collect` records
+            (the paper's Table I: 50 duck, 150 drum).
+        instructions: the natural-language paraphrases, one drawn per episode.
+    """
+
+    task: str
+    window: int
+    execution_horizon: int
+    max_episode_steps: int
+    control_hz: float
+    physics_hz: float
+    default_episodes: int
+    instructions: tuple[str, ...]
+
+    @property
+    def control_dt(self) -> float:
+        return 1.0 / self.control_hz
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control step."""
+        return round(self.physics_hz / self.control_hz)
+
+
+_CONFIGS = {
+    "duck": TaskConfig(
+        task="duck",
+        window=16,
+        execution_horizon=8,
+        max_episode_steps=150,
+        control_hz=10.0,
+        physics_hz=500.0,
+        default_episodes=50,
+        instructions=(
+            "scoop the duck out of the water",
+            "lift the rubber duck out of the tank with the ladle",
+            "use the ladle to fish the duck out of the water",
+            "get the duck out of the water",
+            "scoop up the floating duck",
+            "pick the duck up with the ladle",
+            "take the rubber duck out of the tank",
+            "ladle the duck out of the water and hold it up",
+            "rescue the duck from the water",
+            "catch the drifting duck with the scoop",
+        ),
+    ),
+    "drum": TaskConfig(
+        task="drum",
+        window=16,
+        execution_horizon=8,
+        max_episode_steps=120,
+        control_hz=10.0,
+        physics_hz=500.0,
+        default_episodes=150,
+        instructions=(
+            "hit the drum three times",
+            "strike the drum three times and stop",
+            "beat the drum exactly three times",
+            "play three beats on the drum",
+            "tap the drum head three times, then rest",
+            "give the drum three hits",
+            "drum three times and then hold still",
+            "hit the drum with the stick three times",
+            "knock on the drum three times",
+            "play the drum: three strikes, no more",
+        ),
+    ),
+}
+
+
+def task_config(task: str) -> TaskConfig:
+    """The `TaskConfig` of "duck" or "drum"; any other name raises `SceneError`."""
+    if task not in _CONFIGS:
+        raise SceneError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
+    return _CONFIGS[task]

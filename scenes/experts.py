@@ -1,0 +1,172 @@
+"""Scripted experts that vary like human demonstrations.
+
+`expert(env)` returns a callable `(obs, info) -> action (7,)`. The expert reads the true
+state of the world through `env.unwrapped` (where the duck is, how many hits were counted),
+which the policies never see; they learn from the images it produced. Every episode draws its
+own speeds, heights, offsets and pauses from `env.unwrapped.episode_seed`, so the same seed
+gives the same demonstration.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium
+import numpy as np
+
+from scenes.errors import SceneError
+from scenes.tools import LADLE_RADIUS, STICK_TIP_RADIUS
+
+
+def _toward(current: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
+    """A point on the line current -> target at most max_step away from current."""
+    delta = target - current
+    dist = np.linalg.norm(delta)
+    if dist <= max_step:
+        return target.copy()
+    return current + delta * (max_step / dist)
+
+
+class _Expert:
+    def __init__(self, env: gymnasium.Env) -> None:
+        self.env = env.unwrapped
+        self._episode = -1
+        self.dt = self.env.control_dt
+
+    def __call__(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
+        if self.env.episode_id != self._episode:
+            self._episode = self.env.episode_id
+            self._begin(np.random.default_rng(self.env.episode_seed), obs)
+        return self._act(obs, info)
+
+    def _begin(self, rng: np.random.Generator, obs: dict[str, np.ndarray]) -> None:
+        raise NotImplementedError
+
+    def _act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
+        raise NotImplementedError
+
+
+class DuckExpert(_Expert):
+    """Approach behind the duck, sink the bowl under it, slide beneath it, lift, hold.
+
+    The bowl leads along the TCP's +x axis with the handle behind it, so the scoop runs
+    along the direction the bowl faces (roughly away from the robot, +-0.45 rad).
+    """
+
+    def _begin(self, rng: np.random.Generator, obs: dict[str, np.ndarray]) -> None:
+        env = self.env
+        self.phase = "approach"
+        self.angle_offset = rng.uniform(-0.45, 0.45)
+        self.approach_height = rng.uniform(0.05, 0.08)  # bowl floor above the surface
+        self.standoff = LADLE_RADIUS + rng.uniform(0.05, 0.07)
+        self.depth = rng.uniform(0.066, 0.078)  # bowl floor below the surface
+        self.approach_speed = rng.uniform(0.2, 0.3)
+        self.descend_speed = rng.uniform(0.08, 0.12)
+        self.slide_speed = rng.uniform(0.08, 0.12)
+        self.lift_speed = rng.uniform(0.09, 0.14)
+        self.lift_height = rng.uniform(0.10, 0.15)
+        self.tilt = rng.uniform(-0.05, 0.05, 2)
+        self.pause = int(rng.integers(0, 3))
+        self.surface = env.surface_z
+        self.lift_xy: np.ndarray | None = None
+        # The scoop direction is fixed once, from where the duck is at the start.
+        duck = env.duck_pos[:2]
+        base_angle = np.arctan2(duck[1], duck[0])
+        self.yaw = base_angle + self.angle_offset
+        self.u = np.array([np.cos(self.yaw), np.sin(self.yaw)])
+        self.target = obs["ee_pose"][:3].copy()
+
+    def _act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
+        env = self.env
+        tcp = self.target
+        duck = env.duck_pos[:2] + 0.3 * env.duck_velocity()[:2]  # a little look-ahead
+        behind = duck - self.u * self.standoff
+        if self.phase == "approach":
+            goal = np.array([*behind, self.surface + self.approach_height])
+            self.target = _toward(tcp, goal, self.approach_speed * self.dt)
+            if np.linalg.norm(self.target - goal) < 0.01:
+                self.phase = "descend"
+        elif self.phase == "descend":
+            goal = np.array([*behind, self.surface - self.depth])
+            self.target = _toward(tcp, goal, self.descend_speed * self.dt)
+            if np.linalg.norm(self.target - goal) < 0.005:
+                self.phase = "pause" if self.pause else "slide"
+        elif self.phase == "pause":
+            self.pause -= 1
+            if self.pause <= 0:
+                self.phase = "slide"
+        elif self.phase == "slide":
+            goal = np.array([*(duck + 0.01 * self.u), self.surface - self.depth])
+            self.target = _toward(tcp, goal, self.slide_speed * self.dt)
+            if np.linalg.norm(self.target[:2] - duck) < 0.012:
+                self.phase = "lift"
+                self.lift_xy = self.target[:2].copy()
+        elif self.phase in ("lift", "hold"):
+            goal = np.array([*self.lift_xy, self.surface + self.lift_height])
+            self.target = _toward(tcp, goal, self.lift_speed * self.dt)
+        return np.array([*self.target, self.tilt[0], self.tilt[1], self.yaw, 0.0])
+
+
+class DrumExpert(_Expert):
+    """Go to a hover pose over the drum, wait, strike three times, return to the same hover.
+
+    Each strike is one step down onto the head and one step back up to the hover pose,
+    followed by 1-2 steps of hover: three strikes take 9-12 steps, inside one window (W=16).
+    The expert counts the hits the drum registered, so a glancing strike is repeated.
+    """
+
+    def _begin(self, rng: np.random.Generator, obs: dict[str, np.ndarray]) -> None:
+        env = self.env
+        head = env.drum_pos
+        offset = rng.uniform(-0.03, 0.03, 2)
+        height = rng.uniform(0.06, 0.09)
+        self.hover = np.array(
+            [head[0] + offset[0], head[1] + offset[1], head[2] + STICK_TIP_RADIUS + height]
+        )
+        self.head_z = head[2]
+        self.rpy = np.array([*rng.uniform(-0.06, 0.06, 2), rng.uniform(-0.2, 0.2)])
+        self.speed = rng.uniform(0.08, 0.14)
+        self.wait = int(rng.integers(4, 10))
+        self.depth = lambda: rng.uniform(0.01, 0.025)  # commanded depth below the head
+        self.gap = lambda: int(rng.integers(1, 3))
+        self.phase = "approach"
+        self.queue: list[np.ndarray] = []
+        self.target = obs["ee_pose"][:3].copy()
+
+    def _act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
+        if self.phase == "approach":
+            self.target = _toward(self.target, self.hover, self.speed * self.dt)
+            if np.linalg.norm(obs["ee_pose"][:3] - self.hover) < 0.003:
+                self.phase = "wait"
+        elif self.phase == "wait":
+            self.target = self.hover.copy()
+            self.wait -= 1
+            if self.wait <= 0:
+                self.phase = "strike"
+        if self.phase == "strike":
+            if not self.queue:
+                if info.get("hits", 0) >= 3:
+                    self.phase = "rest"
+                else:
+                    down = self.hover.copy()
+                    down[2] = self.head_z + STICK_TIP_RADIUS - self.depth()
+                    self.queue = [down, self.hover.copy()] + [self.hover.copy()] * self.gap()
+            if self.queue:
+                self.target = self.queue.pop(0)
+        if self.phase == "rest":
+            self.target = self.hover.copy()
+        return np.array([*self.target, *self.rpy, 0.0])
+
+
+def expert(env: gymnasium.Env) -> Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]:
+    """The scripted expert of a duck or drum env: a callable (obs, info) -> action (7,)."""
+    task = getattr(env.unwrapped, "task", None)
+    if task == "duck":
+        return DuckExpert(env)
+    if task == "drum":
+        return DrumExpert(env)
+    raise SceneError(
+        f"No scripted expert for {type(env.unwrapped).__name__}; "
+        "expected an env from scenes.make('duck' | 'drum')."
+    )
