@@ -81,8 +81,10 @@ class BCZLSTMPolicy(ImageBCPolicy):
             raise ConfigError("'prev_action' contains NaN or infinite values.")
         _, (hidden, _) = self.history(self.action_normalizer.normalize(prev_action.float()))
         feature = hidden[-1]
-        rate = self.options.history_dropout
-        if self.training and rate > 0:
+        if self.training:
+            # Always through torch.where, so the "no history" vector is in every step's
+            # graph (DistributedDataParallel expects every parameter used).
+            rate = self.options.history_dropout
             drop = torch.rand(batch_size, 1, device=feature.device) < rate
             feature = torch.where(drop, self.no_history.expand_as(feature), feature)
         return feature

@@ -269,7 +269,7 @@ class ModAttnPolicy(Policy):
         terms = self.loss_terms(batch)
         aux = [value for name, value in terms.items() if name != "action"]
         loss = terms["action"]
-        if aux and self.options.aux_weight > 0:
+        if aux:  # even with aux_weight 0, so that DDP sees the heads used
             loss = loss + self.options.aux_weight * torch.stack(aux).sum()
         return loss
 
