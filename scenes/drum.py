@@ -24,7 +24,7 @@ DRUM_REGION = np.array([[0.46, -0.10], [0.58, 0.10]])
 TARGET_HITS = 3
 REST_TIME = 2.5  # s without touching the head, arm still, after the third hit
 REST_SPEED = 0.02  # m/s: the TCP counts as resting below this speed
-CAMERA = CameraPose(pos=(0.95, -0.75, 0.55), lookat=(0.5, 0.0, 0.2))
+CAMERA = CameraPose(pos=(0.98, -0.62, 0.52), lookat=(0.52, 0.0, 0.2))
 
 
 def build_drum_spec() -> mujoco.MjSpec:

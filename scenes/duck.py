@@ -29,7 +29,7 @@ WATER_SURFACE = 0.10  # water surface height above the table (m)
 DUCK_REGION = np.array([[0.45, -0.13], [0.64, 0.13]])  # start positions, >= 13 cm from walls
 CLEAR_HEIGHT = 0.005
 HOLD_STEPS = 5
-CAMERA = CameraPose(pos=(1.22, -0.72, 0.78), lookat=(0.48, 0.0, 0.16))
+CAMERA = CameraPose(pos=(1.08, -0.58, 0.70), lookat=(0.55, 0.0, 0.12))
 
 # The duck in its body frame (x towards the beak, z up): an ellipsoid body and a sphere head.
 DUCK_BODY = np.array([0.034, 0.026, 0.022])  # ellipsoid semi-axes

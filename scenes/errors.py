@@ -7,3 +7,7 @@ class SceneError(Exception):
 
 class ActionError(SceneError, ValueError):
     """An action that cannot be executed (wrong shape, NaN or infinite values)."""
+
+
+class DatasetError(SceneError):
+    """A dataset path that cannot be written or resumed (another task, not a dataset, ...)."""

@@ -1,0 +1,58 @@
+"""`diffcontrol collect`: record scripted-expert demonstrations into a zarr dataset.
+
+    diffcontrol collect --task duck --episodes 50 --out data/duck.zarr
+
+Defaults follow the paper's Table I (50 duck, 150 drum episodes). Interrupted collections
+keep their whole episodes; running the same command again resumes them.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", required=True, choices=("duck", "drum"), help="which task")
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="episodes the dataset should hold (default: 50 duck, 150 drum)",
+    )
+    parser.add_argument("--out", required=True, help="dataset path (a .zarr folder)")
+    parser.add_argument("--seed", type=int, default=0, help="first env seed (default 0)")
+    parser.add_argument(
+        "--image-size", type=int, default=96, help="camera image side in pixels (96; 224)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from app.cli import CliError
+    from scenes.config import task_config
+    from scenes.dataset import collect
+
+    episodes = (
+        args.episodes if args.episodes is not None else task_config(args.task).default_episodes
+    )
+    if episodes < 1:
+        raise CliError(f"--episodes must be at least 1, got {episodes}.")
+    if not 16 <= args.image_size <= 480:
+        raise CliError(f"--image-size must be between 16 and 480, got {args.image_size}.")
+    result = collect(
+        args.task,
+        episodes,
+        args.out,
+        seed=args.seed,
+        image_size=args.image_size,
+        progress=not args.no_progress,
+    )
+    skipped = f", {len(result.skipped_seeds)} failed seeds skipped" if result.skipped_seeds else ""
+    print(
+        f"{result.path}: {result.episodes} {args.task} episodes, {result.steps} steps "
+        f"({result.new_episodes} new{skipped})"
+    )
+    return 0

@@ -1,0 +1,245 @@
+"""Expert demonstrations as a zarr store in Diffusion Policy's replay-buffer layout.
+
+    data/image        (N, H, W, 3) uint8   the policy camera at each step
+    data/action       (N, 7) float32       the command issued at that step
+    data/ee_pose      (N, 7) float32       the end-effector pose observed at that step
+    data/target_pos   (N, 3) float32       duck centre / drum-head centre
+    meta/episode_ends (E,) int64           row index one past each episode's last step
+    meta/instruction  (E,) str             the episode's instruction
+    meta/seed         (E,) int64           the env seed that reproduces the episode
+    attrs: task, image_size, format
+
+Rows are concatenated over episodes. An episode is written data first, then its
+instruction and seed, and `meta/episode_ends` last: a collection interrupted at any moment
+leaves whole episodes behind, and resuming truncates whatever lies beyond the last recorded
+episode end.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from scenes.config import task_config
+from scenes.errors import DatasetError
+
+FORMAT = "diffcontrol-replay-v1"
+DATA_KEYS = {"action": 7, "ee_pose": 7, "target_pos": 3}
+# A demonstration that fails (rare) is skipped and the next seed is tried, up to this many
+# failures in a row before the collection gives up.
+MAX_FAILURES_IN_A_ROW = 20
+
+
+@dataclass
+class CollectResult:
+    path: Path
+    episodes: int  # episodes in the dataset now
+    new_episodes: int  # recorded by this call
+    steps: int  # rows in the dataset now
+    skipped_seeds: list[int]  # seeds whose demonstration failed
+
+
+def _is_dataset(group: zarr.Group) -> bool:
+    return group.attrs.get("format") == FORMAT
+
+
+def open_dataset(path: str | Path) -> zarr.Group:
+    """Open an existing dataset read-only; `DatasetError` if `path` is not one."""
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path} does not exist.")
+    try:
+        group = zarr.open_group(str(path), mode="r")
+    except Exception as exc:  # zarr raises several types for a non-store path
+        raise DatasetError(f"{path} is not a zarr dataset ({exc}).") from exc
+    if not _is_dataset(group):
+        raise DatasetError(f"{path} is a zarr store but not a diffcontrol dataset.")
+    return group
+
+
+def _valid_episode_count(ends: np.ndarray, rows: int) -> int:
+    """How many leading episode ends are consistent (strictly increasing, within the data).
+
+    `resize` extends an array before the new value is written, so a crash in between leaves
+    a trailing fill value (0) behind; such entries are not episodes.
+    """
+    count, last = 0, 0
+    for end in ends:
+        if end <= last or end > rows:
+            break
+        count, last = count + 1, int(end)
+    return count
+
+
+def open_for_writing(path: str | Path, task: str, image_size: int) -> zarr.Group:
+    """Create a dataset at `path`, or reopen one of the same task and image size for resuming.
+
+    Whatever lies beyond the last whole episode is truncated. Raises `DatasetError` for a
+    path that holds something else (a file, a non-dataset folder, another task's dataset).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise DatasetError(f"--out {path} is a file, not a dataset folder; choose another path.")
+    if path.is_dir() and any(path.iterdir()):
+        try:
+            group = zarr.open_group(str(path), mode="r+")
+        except Exception as exc:
+            raise DatasetError(
+                f"--out {path} is a folder that is not a zarr dataset; choose another path."
+            ) from exc
+        if not _is_dataset(group):
+            raise DatasetError(
+                f"--out {path} is a zarr store but not a diffcontrol dataset; choose another path."
+            )
+        if group.attrs.get("task") != task:
+            raise DatasetError(
+                f"--out {path} holds a {group.attrs.get('task')!r} dataset; refusing to add "
+                f"{task!r} episodes to it. Choose another path."
+            )
+        if int(group.attrs.get("image_size", -1)) != image_size:
+            raise DatasetError(
+                f"--out {path} holds {group.attrs.get('image_size')}-pixel images; resume with "
+                f"--image-size {group.attrs.get('image_size')} or choose another path."
+            )
+        _truncate_to_whole_episodes(group)
+        return group
+
+    group = zarr.open_group(str(path), mode="w")
+    group.attrs.update({"format": FORMAT, "task": task, "image_size": image_size})
+    chunk = 64
+    group.create_array(
+        "data/image",
+        shape=(0, image_size, image_size, 3),
+        dtype="uint8",
+        chunks=(chunk, image_size, image_size, 3),
+    )
+    for key, dim in DATA_KEYS.items():
+        group.create_array(f"data/{key}", shape=(0, dim), dtype="float32", chunks=(4096, dim))
+    group.create_array("meta/instruction", shape=(0,), dtype=str, chunks=(1024,))
+    group.create_array("meta/seed", shape=(0,), dtype="int64", chunks=(1024,))
+    group.create_array("meta/episode_ends", shape=(0,), dtype="int64", chunks=(1024,))
+    return group
+
+
+def _truncate_to_whole_episodes(group: zarr.Group) -> None:
+    ends_arr = group["meta/episode_ends"]
+    rows = min(group[f"data/{k}"].shape[0] for k in ("image", *DATA_KEYS))
+    ends = ends_arr[:]
+    count = _valid_episode_count(ends, rows)
+    rows = int(ends[count - 1]) if count else 0
+    for key in ("image", *DATA_KEYS):
+        arr = group[f"data/{key}"]
+        if arr.shape[0] != rows:
+            arr.resize((rows, *arr.shape[1:]))
+    for key in ("instruction", "seed", "episode_ends"):
+        arr = group[f"meta/{key}"]
+        if arr.shape[0] != count:
+            arr.resize((count,))
+
+
+def append_episode(group: zarr.Group, episode: dict[str, Any]) -> None:
+    """Append one episode: `image` (T, H, W, 3), `action`/`ee_pose` (T, 7), `target_pos`
+    (T, 3), `instruction` (str), `seed` (int). `meta/episode_ends` is written last."""
+    ends = group["meta/episode_ends"]
+    start = int(ends[-1]) if ends.shape[0] else 0
+    steps = len(episode["action"])
+    for key in ("image", *DATA_KEYS):
+        arr = group[f"data/{key}"]
+        values = np.asarray(episode[key])
+        arr.resize((start + steps, *arr.shape[1:]))
+        arr[start:] = values
+    count = ends.shape[0]
+    for key, value in (
+        ("instruction", np.array([episode["instruction"]])),
+        ("seed", np.array([episode["seed"]], dtype=np.int64)),
+    ):
+        arr = group[f"meta/{key}"]
+        arr.resize((count + 1,))
+        arr[count:] = value
+    ends.resize((count + 1,))
+    ends[count:] = np.array([start + steps], dtype=np.int64)
+
+
+def record_episode(env: Any, policy: Callable, seed: int) -> tuple[dict[str, Any], dict]:
+    """Run one expert episode from `env.reset(seed=seed)`; returns (episode arrays, last info)."""
+    obs, info = env.reset(seed=seed)
+    frames: dict[str, list] = {"image": [], "action": [], "ee_pose": [], "target_pos": []}
+    while True:
+        action = policy(obs, info)
+        frames["image"].append(obs["image"])
+        frames["ee_pose"].append(obs["ee_pose"])
+        frames["target_pos"].append(info["target_pos"])
+        frames["action"].append(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    episode = {k: np.stack(v) for k, v in frames.items()}
+    episode["instruction"] = env.unwrapped.instruction
+    episode["seed"] = seed
+    return episode, info
+
+
+def collect(
+    task: str,
+    episodes: int,
+    out: str | Path,
+    seed: int = 0,
+    image_size: int = 96,
+    progress: bool = True,
+    on_episode: Callable[[int], None] | None = None,
+) -> CollectResult:
+    """Record successful expert demonstrations until the dataset holds `episodes` of them.
+
+    Seeds are tried in order from `seed`; a resumed collection continues after the last
+    recorded seed. `on_episode(count)` is called after each episode is stored.
+    """
+    from scenes import expert, make
+
+    task_config(task)  # rejects unknown tasks before touching the disk
+    if episodes < 1:
+        raise DatasetError(f"--episodes must be at least 1, got {episodes}.")
+    group = open_for_writing(out, task, image_size)
+    done = group["meta/episode_ends"].shape[0]
+    next_seed = int(group["meta/seed"][-1]) + 1 if done else seed
+    env = make(task, image_size=image_size)
+    policy = expert(env)
+    skipped: list[int] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, initial=min(done, episodes), desc=f"collect {task}", unit="ep")
+    new = 0
+    failures = 0
+    try:
+        while done < episodes:
+            episode, info = record_episode(env, policy, next_seed)
+            if info["success"]:
+                append_episode(group, episode)
+                done += 1
+                new += 1
+                failures = 0
+                if bar is not None:
+                    bar.update(1)
+                if on_episode is not None:
+                    on_episode(done)
+            else:
+                skipped.append(next_seed)
+                failures += 1
+                if failures >= MAX_FAILURES_IN_A_ROW:
+                    raise DatasetError(
+                        f"The {task} expert failed {failures} times in a row "
+                        f"(last seed {next_seed}: {info['failure']})."
+                    )
+            next_seed += 1
+    finally:
+        if bar is not None:
+            bar.close()
+        env.close()
+    steps = int(group["meta/episode_ends"][-1]) if done else 0
+    return CollectResult(Path(out), done, new, steps, skipped)
