@@ -1,0 +1,68 @@
+"""`diffcontrol demo`: the browser demo at localhost.
+
+Starts a viser server with one shared simulation, prints the URL and runs until Ctrl-C.
+It binds 127.0.0.1 unless --host says otherwise (viser's own default is every interface);
+a busy port is replaced by the next free one, said on the console.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+TASKS = ("duck", "drum", "cosine")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", default="duck", help="first task shown: duck, drum or cosine")
+    parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
+    parser.add_argument(
+        "--stream-hz",
+        type=float,
+        default=10.0,
+        help="most frames per second sent to the browser (adapts down under load; 0 pauses)",
+    )
+    parser.add_argument("--device", default="cpu", help="torch device for the policies")
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.cli import CliError
+
+    if args.task not in TASKS:
+        raise CliError(f"unknown task {args.task!r}; expected one of {', '.join(TASKS)}")
+    if not 0 <= args.port <= 65535:
+        raise CliError(f"--port should be between 0 and 65535, got {args.port}")
+    if args.stream_hz < 0:
+        raise CliError(f"--stream-hz should be 0 or more, got {args.stream_hz}")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+    from app.web.policies import PolicyBook
+    from app.web.server import DemoApp, port_is_free
+
+    if args.port and not port_is_free(args.host, args.port):
+        print(f"diffcontrol demo: port {args.port} is busy; trying the next free one", flush=True)
+    try:
+        app = DemoApp(
+            task=args.task,
+            host=args.host,
+            port=args.port,
+            stream_hz=args.stream_hz,
+            policies=PolicyBook(device=args.device),
+        )
+    except OSError as exc:
+        raise CliError(f"could not start the server on {args.host}:{args.port}: {exc}") from exc
+    host = "localhost" if app.host in ("127.0.0.1", "localhost") else app.host
+    print(
+        f"diffcontrol demo: open http://{host}:{app.port} in a browser (Ctrl-C to stop)", flush=True
+    )
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        print("diffcontrol demo: stopping", file=sys.stderr, flush=True)
+    finally:
+        app.stop()
+    return 0

@@ -1,0 +1,104 @@
+"""Which policies the demo can run for a task, and loading them once.
+
+The methods come from the shipped checkpoints (`app.checkpoints`); a method without a
+checkpoint is listed with the reason it cannot run, and never crashes the server. The
+scripted expert of the robot tasks is always available.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+#: Method names as they appear in the panel, in the panel's order.
+METHOD_LABELS: dict[str, str] = {
+    "diff_control": "Diff-Control",
+    "diffusion_policy": "Diffusion Policy",
+    "image_bc": "Image-BC",
+    "modattn": "ModAttn",
+    "bcz_lstm": "BC-Z LSTM",
+    "expert": "Expert",
+}
+LABEL_METHODS = {label: method for method, label in METHOD_LABELS.items()}
+
+
+def compare_partner(method: str) -> str:
+    """The policy whose samples `Compare` overlays: the other of the two diffusion methods."""
+    return "diffusion_policy" if method == "diff_control" else "diff_control"
+
+
+class PolicyBook:
+    """Availability and cached executors per (task, method).
+
+    Args:
+        device: torch device the policies run on.
+        loader: `load_executor(task, method, device)`; defaults to `app.checkpoints`'.
+        availability: `available_methods(task) -> {method: None | reason}`; defaults to
+            `app.checkpoints`'. Tests pass small fakes.
+    """
+
+    def __init__(self, device: str = "cpu", loader=None, availability=None) -> None:
+        self.device = device
+        self._loader = loader
+        self._availability = availability
+        self._executors: dict[tuple[str, str], Any] = {}
+        self._errors: dict[tuple[str, str], str] = {}
+        self._lock = threading.Lock()
+
+    def available(self, task: str) -> dict[str, str | None]:
+        """{method: None if it can run, else why not}, every method of `METHOD_LABELS`."""
+        out: dict[str, str | None] = {}
+        try:
+            found = dict(self._availability_fn()(task))
+        except Exception as exc:  # a missing module or a broken asset folder
+            found = {}
+            default_reason = f"checkpoints cannot be listed ({_one_line(exc)})"
+        else:
+            default_reason = "no checkpoint for this task"
+        for method in METHOD_LABELS:
+            if method == "expert":
+                out[method] = None if task in ("duck", "drum") else "the toy has no expert"
+            elif (task, method) in self._errors:
+                out[method] = self._errors[(task, method)]
+            else:
+                out[method] = found.get(method, default_reason)
+        return out
+
+    def executor(self, task: str, method: str):
+        """The `WindowExecutor` of a method (loaded on first use, then shared).
+
+        Raises:
+            RuntimeError: with the reason if it cannot be loaded (remembered as unavailable).
+        """
+        key = (task, method)
+        with self._lock:
+            if key in self._executors:
+                return self._executors[key]
+            if key in self._errors:
+                raise RuntimeError(self._errors[key])
+            try:
+                executor = self._loader_fn()(task, method, device=self.device)
+            except Exception as exc:
+                self._errors[key] = f"failed to load: {_one_line(exc)}"
+                raise RuntimeError(self._errors[key]) from exc
+            self._executors[key] = executor
+            return executor
+
+    def _availability_fn(self):
+        if self._availability is not None:
+            return self._availability
+        from app import checkpoints
+
+        return checkpoints.available_methods
+
+    def _loader_fn(self):
+        if self._loader is not None:
+            return self._loader
+        from app import checkpoints
+
+        return checkpoints.load_executor
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__

@@ -1,0 +1,192 @@
+"""The demo server: one viser server, one shared simulation, the scene and the panel.
+
+`DemoApp` composes the parts: `Session` (the simulation thread), `MjScene` (the MuJoCo world
+as viser nodes), `PlanOverlay` (the sampled windows), the duck's drag gizmo, `Panel` and
+`CosineView`. It implements the session's `View` protocol: the session calls `task_changed`,
+`frame` and `plan` from its thread, with the session's lock held.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+
+import numpy as np
+import viser
+
+from app.web.cosine_view import CosineView
+from app.web.mjviser import MjScene
+from app.web.overlays import PlanOverlay
+from app.web.panel import Panel
+from app.web.policies import PolicyBook
+from app.web.session import Plan, Session
+
+
+def port_is_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+class DemoApp:
+    """The running web app.
+
+    Args:
+        task: the first task shown ("duck", "drum" or "cosine").
+        host: interface to bind (127.0.0.1 keeps the demo on this machine).
+        port: port to try first; viser moves to the next free one if it is taken. 0 lets
+            the operating system choose.
+        stream_hz: most frames per second sent to browsers (0 pauses streaming).
+        policies, encoder, session_options: test hooks (fake policies, a fake encoder,
+            `make_env`/`expert` for `Session`).
+    """
+
+    def __init__(
+        self,
+        task: str = "duck",
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        stream_hz: float = 10.0,
+        policies: PolicyBook | None = None,
+        encoder=None,
+        **session_options,
+    ) -> None:
+        self.requested_port = port
+        self.server = viser.ViserServer(
+            host=host, port=port, label="Diff-Control demo", verbose=False
+        )
+        self.server.scene.set_up_direction("+z")
+        self.server.gui.configure_theme(control_width="large")
+        self.session = Session(
+            task, policies=policies, view=self, stream_hz=stream_hz, **session_options
+        )
+        self.scene: MjScene | None = None
+        self.overlay = PlanOverlay(self.server)
+        self.duck_gizmo: viser.TransformControlsHandle | None = None
+        self._dragging = False
+        self._last_path_len = -1
+        self.panel = Panel(self.server, self.session, encoder=encoder)
+        self.cosine = CosineView(self.server, self.session)
+        if encoder is None:
+            # Load the sentence encoder while the page opens, not at the first Run.
+            threading.Thread(target=self._warm_encoder, daemon=True).start()
+        self.session.start()
+
+    @property
+    def host(self) -> str:
+        return self.server.get_host()
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def stop(self) -> None:
+        self.session.stop()
+        self.server.stop()
+
+    def _warm_encoder(self) -> None:
+        try:
+            self.panel.encoder().encode(["warm up"])
+        except Exception as exc:  # shown when Run is pressed
+            print(f"diffcontrol demo: the language encoder could not be loaded: {exc}")
+
+    # ---- View protocol (called on the simulation thread) --------------------------------
+    def task_changed(self, session: Session) -> None:
+        if self.scene is not None:
+            self.scene.remove()
+            self.scene = None
+        if self.duck_gizmo is not None:
+            self.duck_gizmo.remove()
+            self.duck_gizmo = None
+        self.overlay.clear()
+        self.cosine.hide()
+        env = session.unwrapped
+        if session.task == "cosine":
+            self.cosine.show()
+        elif env is not None:
+            self.scene = MjScene(self.server, env.model)
+            self._set_camera(env)
+            if hasattr(env, "move_duck"):
+                self._add_duck_gizmo(session)
+        self._last_path_len = -1
+        self.panel.task_changed()
+        self.frame(session)
+
+    def frame(self, session: Session) -> None:
+        env = session.unwrapped
+        if self.scene is not None and env is not None:
+            self.scene.update(env.data)
+            if self.duck_gizmo is not None and not self._dragging:
+                pos = duck_position(env)
+                if pos is not None:
+                    self.duck_gizmo.position = pos
+            if len(session.path) != self._last_path_len:
+                self._last_path_len = len(session.path)
+                self.overlay.show_path(np.array(session.path[-300:]))
+        self.panel.update_readouts(session.readouts())
+        if session.obs is not None:
+            self.panel.update_camera(session.obs.get("image"))
+
+    def plan(self, session: Session, plan: Plan | None) -> None:
+        if plan is None:
+            self.overlay.clear()
+            self._last_path_len = -1
+            return
+        self.overlay.show_plan(
+            plan.method, plan.samples, plan.compare_method, plan.compare_samples, plan.prev_window
+        )
+
+    # ---- scene helpers ------------------------------------------------------------------
+    def _set_camera(self, env) -> None:
+        workspace = getattr(env, "workspace", None)
+        if workspace is not None:
+            # The task happens in the arm's workspace box, low over the table.
+            center = np.asarray(workspace, dtype=float).mean(axis=0) * np.array([1.0, 1.0, 0.5])
+            position = center + np.array([1.0, -1.25, 0.75])
+        else:
+            center = np.array(env.model.stat.center, dtype=float)
+            position = center + float(env.model.stat.extent) * np.array([0.9, -0.9, 0.6])
+        self.server.initial_camera.position = position
+        self.server.initial_camera.look_at = center
+        for client in self.server.get_clients().values():
+            client.camera.position = position
+            client.camera.look_at = center
+
+    def _add_duck_gizmo(self, session: Session) -> None:
+        env = session.unwrapped
+        pos = duck_position(env)
+        self.duck_gizmo = self.server.scene.add_transform_controls(
+            "/duck_gizmo",
+            scale=0.12,
+            disable_rotations=True,
+            depth_test=False,
+            position=pos if pos is not None else (0.0, 0.0, 0.0),
+        )
+
+        @self.duck_gizmo.on_update
+        def _(event) -> None:
+            # "start"/"update" while the person drags, "end" at release.
+            self._dragging = event.phase != "end"
+            future = session.request_duck(
+                np.array(event.target.position), final=event.phase == "end"
+            )
+            if future is not None:
+                try:
+                    future.result(10)
+                except Exception as exc:
+                    self.panel.message.content = f"Moving the duck failed: {exc}"
+
+
+def duck_position(env) -> np.ndarray | None:
+    """(3,) world position of the duck body, or None if the model has none."""
+    import mujoco
+
+    body = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, "duck")
+    return None if body < 0 else np.array(env.data.xpos[body])

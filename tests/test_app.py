@@ -1,0 +1,336 @@
+"""The web app without a browser: the server and the panel's handles driven from Python.
+
+One app is shared by the tests of this file (building the worlds and loading the sentence
+encoder is the slow part). Buttons are pressed the way viser does it for a browser click:
+assigning `value = True` runs the button's callbacks; dropdowns, checkboxes and text fields
+are assigned their new value. Small untrained policies stand in for checkpoints.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.web.policies import PolicyBook
+from app.web.server import DemoApp, duck_position
+
+REPO = Path(__file__).resolve().parent.parent
+# The `diffcontrol` entry point, run by the test's own interpreter.
+CLI = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main(sys.argv[1:]))"]
+
+
+def tiny_executor(task: str, method: str, device: str = "cpu"):
+    """An untrained, very small policy of the real classes behind the real executor."""
+    from policy.config import PolicyConfig
+    from policy.registry import build_policy
+    from policy.runner import WindowExecutor
+
+    config = PolicyConfig(
+        method=method,
+        task=task,
+        action_dim=7,
+        window=16,
+        execution_horizon=8,
+        state_dim=7,
+        image_size=96,
+        lang_dim=384,
+        vision_width=8,
+        method_options={
+            "unet": {"down_dims": [16, 32], "step_embed_dim": 16},
+            "inference_steps": 3,
+        },
+    )
+    policy = build_policy(config)
+    rng = np.random.default_rng(0)
+    poses = np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]) + 0.05 * rng.normal(size=(64, 7))
+    policy.fit_normalizers(poses, poses)
+    return WindowExecutor(policy, device=device, seed=0)
+
+
+def fake_availability(task: str) -> dict[str, str | None]:
+    return {
+        "diff_control": None,
+        "diffusion_policy": None,
+        "image_bc": "no checkpoint (test)",
+        "modattn": "no checkpoint (test)",
+        "bcz_lstm": None,  # listed, but its loader fails: a broken asset
+    }
+
+
+def loader(task: str, method: str, device: str = "cpu"):
+    if method == "bcz_lstm":
+        raise FileNotFoundError("assets/checkpoints/duck/bcz_lstm/model.safetensors is truncated")
+    return tiny_executor(task, method, device)
+
+
+def click(button) -> None:
+    button.value = True
+
+
+def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def app():
+    app = DemoApp(
+        task="duck",
+        port=0,
+        stream_hz=5.0,
+        policies=PolicyBook(availability=fake_availability, loader=loader),
+    )
+    yield app
+    app.stop()
+
+
+@pytest.fixture
+def duck(app):
+    if app.session.task != "duck":
+        app.panel.task.value = "Duck scoop"
+        app.session.sync()
+    click(app.panel.reset)
+    app.panel.policy.value = "Expert"
+    return app
+
+
+def test_listens_on_localhost_only(app):
+    assert app.host == "127.0.0.1"
+    with urllib.request.urlopen(f"http://127.0.0.1:{app.port}/", timeout=10) as response:
+        assert b"<html" in response.read().lower()
+    # The machine's other addresses cannot reach it.
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect(("10.255.255.255", 1))
+            own_ip = probe.getsockname()[0]
+        except OSError:
+            own_ip = "127.0.0.1"
+    if own_ip.startswith("127."):
+        pytest.skip("this machine has no non-loopback address to try")
+    with pytest.raises(OSError):
+        socket.create_connection((own_ip, app.port), timeout=2).close()
+
+
+def test_run_pause_resume_reset(duck):
+    panel, session = duck.panel, duck.session
+    panel.instruction.value = "scoop the duck out of the water"
+    click(panel.run)
+    assert panel.status.value == "running"
+    assert "Nearest trained instruction" in panel.feedback.content
+    wait_for(lambda: session.steps >= 3, what="the expert to move the arm")
+    start = session.path[0]
+    wait_for(lambda: np.linalg.norm(session.path[-1] - start) > 0.01, what="the arm to move")
+
+    click(panel.pause)
+    wait_for(lambda: panel.pause.label == "Resume", what="the Pause button to say Resume")
+    assert session.readouts().status == "paused"
+    paused_at = session.steps
+    time.sleep(0.5)
+    assert session.steps == paused_at
+
+    click(panel.pause)
+    wait_for(lambda: session.steps > paused_at + 1, what="the run to resume")
+    assert panel.pause.label == "Pause"
+
+    click(panel.reset)
+    readouts = session.readouts()
+    assert readouts.status == "idle" and readouts.steps == 0
+    time.sleep(0.3)
+    assert session.steps == 0
+
+
+@pytest.mark.parametrize(
+    "text, says",
+    [
+        ("", "empty"),
+        ("scoop the duck " * 20, "too long"),
+        ("what is the capital of France", "does not sound like"),
+    ],
+)
+def test_bad_instruction_does_not_drive_the_robot(duck, text, says):
+    panel, session = duck.panel, duck.session
+    panel.instruction.value = text
+    click(panel.run)
+    assert says in panel.feedback.content
+    time.sleep(0.3)
+    assert session.readouts().status == "idle" and session.steps == 0
+
+
+def test_nearest_instruction_and_similarity_are_shown(duck):
+    duck.panel.instruction.value = "please get that duck out"
+    click(duck.panel.run)
+    assert "get the duck out of the water" in duck.panel.feedback.content
+    assert "similarity 0." in duck.panel.feedback.content
+    click(duck.panel.pause)
+
+
+def test_occlude_camera_changes_the_camera_image(duck):
+    panel, session = duck.panel, duck.session
+    session.set_stream_hz(10)
+    wait_for(lambda: panel._image_key is not None, what="a camera frame")
+    before = panel.camera.image.copy()
+    panel.occlude.value = True
+    session.sync()
+    wait_for(lambda: not np.array_equal(panel.camera.image, before), what="the image to change")
+    assert session.unwrapped.occluded
+    # The occluder blocks most of the view: the image is now mostly one flat colour.
+    diff = np.abs(panel.camera.image.astype(int) - before.astype(int)).sum(axis=2)
+    assert (diff > 30).mean() > 0.3
+    panel.occlude.value = False
+    session.sync()
+    assert not session.unwrapped.occluded
+
+
+def _drag(app, xyz) -> None:
+    from viser._scene_handles import TransformControlsEvent
+
+    gizmo = app.duck_gizmo
+
+    def fire(phase: str) -> None:
+        for callback in gizmo._impl_aux.update_cb:
+            callback(TransformControlsEvent(client=None, client_id=None, target=gizmo, phase=phase))
+
+    # As a browser does it: grab at the current pose, move, release.
+    fire("start")
+    gizmo.position = np.asarray(xyz, dtype=float)
+    fire("update")
+    fire("end")
+
+
+def test_duck_drag_moves_the_duck_and_is_kept_in_the_tank(duck):
+    env = duck.session.unwrapped
+    start = duck_position(env)
+    target = start + np.array([0.05, -0.04, 0.0])
+    _drag(duck, target)
+    duck.session.sync()
+    assert np.linalg.norm(duck_position(env)[:2] - target[:2]) < 0.01
+
+    _drag(duck, start + np.array([3.0, 0.0, 0.0]))  # far outside the tank
+    duck.session.sync()
+    placed = duck_position(env)
+    assert placed[0] < start[0] + 1.0
+    assert "put back inside" in duck.session.readouts().message
+
+
+def test_task_switch_rebuilds_the_scene(app):
+    panel, session = app.panel, app.session
+    panel.task.value = "Drum beats"
+    session.sync()
+    assert session.task == "drum" and session.unwrapped.__class__.__name__.lower().startswith(
+        "drum"
+    )
+    assert panel.hits.visible and not panel.duck_height.visible
+    assert app.duck_gizmo is None and app.scene is not None
+    assert app.scene.body_frame("drum") is not None
+    panel.task.value = "Duck scoop"
+    session.sync()
+    assert session.task == "duck" and app.duck_gizmo is not None
+    assert panel.duck_height.visible and not panel.hits.visible
+
+
+def test_policy_run_draws_samples_compare_and_previous_window(duck):
+    panel, session = duck.panel, duck.session
+    assert panel.policy.options[0] == "Diff-Control"
+    assert "Image-BC (unavailable)" in panel.policy.options
+    panel.policy.value = "Diff-Control"
+    panel.compare.value = True
+    panel.samples.value = 4
+    panel.instruction.value = "scoop up the floating duck"
+    click(panel.run)
+    assert panel.status.value == "running", panel.feedback.content
+    wait_for(
+        lambda: session.last_plan is not None and session.last_plan.prev_window is not None,
+        timeout=60,
+        what="a second replan",
+    )
+    plan = session.last_plan
+    assert plan.samples.shape == (4, 16, 7) and plan.compare_samples.shape == (4, 16, 7)
+    assert plan.compare_method == "diffusion_policy"
+    sets = duck.overlay.visible_sets
+    assert sets["samples"] == 4 * 15 and sets["compare"] == 4 * 15 and sets["previous"] == 15
+    assert "orange: Diffusion Policy" in panel.legend.content
+    wait_for(
+        lambda: panel.gap.value != "" and panel.latency.value != "", what="gap and latency readouts"
+    )
+    assert float(panel.gap.value) >= 0 and float(panel.latency.value) > 0
+    click(panel.reset)
+    panel.compare.value = False
+
+
+def test_unavailable_and_broken_policies_do_not_crash(duck):
+    panel, session = duck.panel, duck.session
+    panel.policy.value = "Image-BC (unavailable)"
+    assert (
+        "unavailable" in panel.feedback.content and "no checkpoint (test)" in panel.feedback.content
+    )
+    assert panel.policy.value == "Expert"
+
+    panel.policy.value = "BC-Z LSTM"
+    panel.instruction.value = "scoop the duck out of the water"
+    click(panel.run)
+    assert "Could not start" in panel.feedback.content and "truncated" in panel.feedback.content
+    assert session.readouts().status == "idle"
+    assert session.policies.available("duck")["bcz_lstm"].startswith("failed to load")
+    # The server still works: the expert runs.
+    panel.policy.value = "Expert"
+    click(panel.run)
+    assert panel.status.value == "running"
+    click(panel.reset)
+
+
+def test_cli_prints_url_takes_next_port_and_stops_on_ctrl_c():
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        env = dict(os.environ, DIFFCONTROL_ASSETS=str(REPO / "tests" / "no-assets"))
+        proc = subprocess.Popen(
+            [*CLI, "demo", "--task", "cosine", "--port", str(port)],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        lines = []
+        try:
+            for line in proc.stdout:
+                lines.append(line)
+                if "open http://" in line:
+                    break
+            text = "".join(lines)
+            assert f"port {port} is busy" in text
+            url = text.split("open ")[-1].split()[0]
+            assert url.startswith("http://localhost:") and url != f"http://localhost:{port}"
+            with urllib.request.urlopen(url.replace("localhost", "127.0.0.1"), timeout=10):
+                pass
+        finally:
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert "Traceback" not in out
+
+
+def test_cli_rejects_an_unknown_task():
+    proc = subprocess.run(
+        [*CLI, "demo", "--task", "pancake"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "unknown task 'pancake'" in proc.stderr and "Traceback" not in proc.stderr
