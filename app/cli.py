@@ -58,8 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "_missing", None):
-        print(f"diffcontrol {args.command}: not built yet ({args._missing} is missing)",
-              file=sys.stderr)
+        print(
+            f"diffcontrol {args.command}: not built yet ({args._missing} is missing)",
+            file=sys.stderr,
+        )
         return 2
     try:
         return int(args._run(args) or 0)

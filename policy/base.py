@@ -128,10 +128,14 @@ class Policy(nn.Module, ABC):
 
 def _expect(batch: dict[str, torch.Tensor], key: str, tail: tuple[int, ...]) -> int:
     if key not in batch:
-        raise ConfigError(f"The batch has no {key!r}; it has {', '.join(sorted(batch)) or 'nothing'}.")
+        raise ConfigError(
+            f"The batch has no {key!r}; it has {', '.join(sorted(batch)) or 'nothing'}."
+        )
     shape = tuple(batch[key].shape)
     if len(shape) != len(tail) + 1 or shape[1:] != tail:
-        raise ConfigError(f"{key!r} should have shape (B, {', '.join(map(str, tail))}). Got {shape}.")
+        raise ConfigError(
+            f"{key!r} should have shape (B, {', '.join(map(str, tail))}). Got {shape}."
+        )
     if not torch.isfinite(batch[key]).all():
         raise ConfigError(f"{key!r} contains NaN or infinite values.")
     return shape[0]

@@ -76,7 +76,9 @@ class PolicyConfig:
                 f"`image_size` should be at least 16 pixels. Got image_size={self.image_size}."
             )
         if self.state_dim == 0 and self.image_size is None and self.lang_dim is None:
-            raise ConfigError("A policy needs an observation: set state_dim, image_size or lang_dim.")
+            raise ConfigError(
+                "A policy needs an observation: set state_dim, image_size or lang_dim."
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -27,7 +27,9 @@ def policy_class(method: str) -> type[Policy]:
     except ModuleNotFoundError as exc:
         if exc.name != module_name:
             raise
-        raise ConfigError(f"Method {method!r} is not built yet ({module_name} is missing).") from exc
+        raise ConfigError(
+            f"Method {method!r} is not built yet ({module_name} is missing)."
+        ) from exc
     return getattr(module, class_name)
 
 

@@ -1,0 +1,64 @@
+"""Where the shipped checkpoints live and which methods a task can run.
+
+Checkpoints are looked up as `<assets>/checkpoints/<task>/<method>/`, where `<assets>` is the
+repository's `assets/` folder or the directory named by $DIFFCONTROL_ASSETS.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from policy.config import METHODS
+
+REPO_ASSETS = Path(__file__).resolve().parent.parent / "assets"
+
+
+def assets_dir() -> Path:
+    return Path(os.environ.get("DIFFCONTROL_ASSETS", REPO_ASSETS))
+
+
+def checkpoint_dir(task: str, method: str) -> Path:
+    return assets_dir() / "checkpoints" / task / method
+
+
+def available_methods(task: str) -> dict[str, str | None]:
+    """method -> None if its checkpoint for `task` loads, else the reason it cannot run."""
+    from policy.checkpoint import read_checkpoint_config
+    from policy.errors import CheckpointError
+
+    out: dict[str, str | None] = {}
+    for method in METHODS:
+        path = checkpoint_dir(task, method)
+        if not path.exists():
+            out[method] = f"no checkpoint for {task} (expected {path})"
+            continue
+        try:
+            meta = read_checkpoint_config(path)
+        except CheckpointError as exc:
+            out[method] = str(exc)
+            continue
+        if meta["method"] != method or meta["task"] != task:
+            out[method] = f"{path} holds {meta['method']} for {meta['task']}"
+            continue
+        out[method] = None
+    return out
+
+
+def load_executor(
+    task: str,
+    method: str,
+    device: str = "cpu",
+    checkpoint: str | Path | None = None,
+    seed: int | None = None,
+):
+    """A `policy.runner.WindowExecutor` for the shipped (or given) checkpoint.
+
+    Raises policy.errors.CheckpointError with the reason when it cannot be loaded.
+    """
+    from policy.checkpoint import load_checkpoint
+    from policy.runner import WindowExecutor
+
+    path = Path(checkpoint) if checkpoint is not None else checkpoint_dir(task, method)
+    policy = load_checkpoint(path, method=method, task=task, device=device)
+    return WindowExecutor(policy, device=device, seed=seed)

@@ -1,0 +1,36 @@
+"""Default policy and training settings per task and method, in one place.
+
+The shipped checkpoints were trained with exactly these (see README); the command line can
+override the step count, batch size and learning rate.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+# U-Net widths: small for the 1-D toy, larger for the arm's 7-D windows.
+UNET = {
+    "cosine": {"down_dims": [32, 64, 128], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 32},
+    "duck": {"down_dims": [64, 128, 256], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 64},
+    "drum": {"down_dims": [64, 128, 256], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 64},
+}
+
+TRAIN: dict[str, dict[str, Any]] = {
+    # steps, batch size and learning rate per task; Diff-Control's stage two uses the same.
+    "cosine": {"steps": 2500, "batch_size": 128, "lr": 1e-3, "warmup_steps": 100},
+    "duck": {"steps": 6000, "batch_size": 64, "lr": 3e-4, "warmup_steps": 200},
+    "drum": {"steps": 6000, "batch_size": 64, "lr": 3e-4, "warmup_steps": 200},
+}
+
+DIFFUSION_METHODS = ("diffusion_policy", "diff_control")
+
+
+def method_options(task: str, method: str) -> dict[str, Any]:
+    if method in DIFFUSION_METHODS:
+        return {
+            "unet": dict(UNET[task]),
+            "num_train_timesteps": 100,
+            "sampler": "ddim",
+            "inference_steps": 10,
+        }
+    return {}

@@ -1,0 +1,108 @@
+"""`diffcontrol train`: train a method on a task's dataset, resumably.
+
+Diff-Control trains in two stages: the base Diffusion Policy first (into OUT/base, or from
+--base), then the transition model on the frozen base (into OUT). Rerunning an interrupted
+command resumes each stage from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from app.cli import CliError
+
+TASKS = ("cosine", "duck", "drum")
+METHODS = ("diff_control", "diffusion_policy", "image_bc", "modattn", "bcz_lstm")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, choices=TASKS)
+    p.add_argument("--method", required=True, choices=METHODS)
+    p.add_argument("--data", help="zarr dataset from `diffcontrol collect` (not used for cosine)")
+    p.add_argument("--out", required=True, help="checkpoint directory to write (and resume)")
+    p.add_argument(
+        "--base",
+        help="diff_control only: a trained diffusion_policy checkpoint to "
+        "build on (default: train one into OUT/base first)",
+    )
+    p.add_argument("--steps", type=int, help="optimiser steps (default: the task's preset)")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument(
+        "--episodes", type=int, default=200, help="cosine only: trajectories to generate"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--half", action="store_true", help="store float16 weights (half the size)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from app.datasets import build_dataset
+    from policy.checkpoint import load_checkpoint
+    from policy.diff_control import DiffControlPolicy
+    from policy.registry import build_policy
+    from policy.train import distributed_context, resolve_device, train
+
+    if args.task != "cosine" and not args.data:
+        raise CliError(
+            f"--data is required for task {args.task!r} (make one with `diffcontrol collect`)."
+        )
+    if args.base and args.method != "diff_control":
+        raise CliError("--base only applies to --method diff_control.")
+    device = resolve_device(args.device)
+    rank, _ = distributed_context(device)
+    out = Path(args.out)
+    train_cfg = _train_config(args)
+    config, dataset = build_dataset(
+        args.task, args.method, args.data, episodes=args.episodes, seed=args.seed
+    )
+
+    def fit(policy):
+        policy.fit_normalizers(
+            dataset.action.numpy(), None if dataset.state is None else dataset.state.numpy()
+        )
+        return policy
+
+    if args.method == "diff_control":
+        if args.base:
+            base = load_checkpoint(args.base, method="diffusion_policy", task=args.task)
+        else:
+            base_cfg = type(config).from_dict({**config.to_dict(), "method": "diffusion_policy"})
+            base = fit(build_policy(base_cfg))
+            _say(rank, f"stage 1/2: base diffusion policy -> {out / 'base'}")
+            train(base, dataset, train_cfg, out / "base", device, progress=not args.no_progress)
+        policy = DiffControlPolicy.from_base(base.cpu())
+        _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
+        meta = {"base_checkpoint": str(args.base or out / "base")}
+    else:
+        policy = fit(build_policy(config))
+        meta = {}
+    summary = train(
+        policy, dataset, train_cfg, out, device, progress=not args.no_progress, extra_meta=meta
+    )
+    _say(rank, f"done: {summary['step']} steps, loss {summary['loss']:.4f}, checkpoint {out}")
+    return 0
+
+
+def _train_config(args):
+    from app.presets import TRAIN
+    from policy.train import TrainConfig
+
+    preset = dict(TRAIN[args.task])
+    for key in ("steps", "batch_size", "lr"):
+        if getattr(args, key) is not None:
+            preset[key] = getattr(args, key)
+    return TrainConfig(
+        **preset,
+        seed=args.seed,
+        half_weights=args.half,
+        checkpoint_every=max(1, preset["steps"] // 5),
+    )
+
+
+def _say(rank: int, text: str) -> None:
+    if rank == 0:
+        print(text, flush=True)

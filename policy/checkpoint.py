@@ -1,0 +1,152 @@
+"""Checkpoints are directories.
+
+    <dir>/config.json        method, task, window, horizon, normaliser statistics, embedding
+                             model, dataset fingerprint, training steps (+ the full config)
+    <dir>/model.safetensors  the weights used for inference (the EMA weights after training)
+    <dir>/train_log.jsonl    one JSON line per logged training step (written by training)
+
+Loading checks each piece and says which is wrong: a missing directory or file, a corrupt
+JSON, truncated weights, weights that do not fit the config, or a checkpoint for another
+method or task than the caller expects.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from policy.base import Policy
+from policy.config import PolicyConfig
+from policy.errors import CheckpointError, PolicyError
+
+FORMAT = "diffcontrol-checkpoint/1"
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+LOG_FILE = "train_log.jsonl"
+
+
+def save_checkpoint(
+    directory: str | Path,
+    policy: Policy,
+    training_steps: int = 0,
+    dataset_fingerprint: str | None = None,
+    half: bool = False,
+    extra: dict[str, Any] | None = None,
+    state_dict: dict[str, torch.Tensor] | None = None,
+) -> Path:
+    """Write `policy` (or `state_dict`, e.g. EMA weights) as a checkpoint directory.
+
+    Files are written under temporary names and renamed, so an interrupted save leaves the
+    previous checkpoint intact. `half` stores float16 weights (half the size; loading casts
+    them back to float32).
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    weights = state_dict if state_dict is not None else policy.state_dict()
+    tensors = {}
+    for key, value in weights.items():
+        value = value.detach().to("cpu").contiguous()
+        if half and value.is_floating_point():
+            value = value.half()
+        tensors[key] = value
+    cfg = policy.config
+    meta = {
+        "format": FORMAT,
+        "method": cfg.method,
+        "task": cfg.task,
+        "window": cfg.window,
+        "execution_horizon": cfg.execution_horizon,
+        "embedding_model": cfg.embedding_model,
+        "normalizer": policy.normalizer_stats(),
+        "dataset_fingerprint": dataset_fingerprint,
+        "training_steps": int(training_steps),
+        "weights_dtype": "float16" if half else "float32",
+        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "config": cfg.to_dict(),
+        **(extra or {}),
+    }
+    tmp_weights = directory / (WEIGHTS_FILE + ".tmp")
+    save_file(tensors, str(tmp_weights))
+    tmp_config = directory / (CONFIG_FILE + ".tmp")
+    tmp_config.write_text(json.dumps(meta, indent=2) + "\n")
+    os.replace(tmp_weights, directory / WEIGHTS_FILE)
+    os.replace(tmp_config, directory / CONFIG_FILE)
+    return directory
+
+
+def read_checkpoint_config(directory: str | Path) -> dict[str, Any]:
+    """The checkpoint's config.json, validated; raises CheckpointError."""
+    directory = Path(directory)
+    if not directory.exists():
+        raise CheckpointError(f"No checkpoint at {directory}.")
+    if not directory.is_dir():
+        raise CheckpointError(f"{directory} is a file; a checkpoint is a directory.")
+    path = directory / CONFIG_FILE
+    if not path.exists():
+        raise CheckpointError(
+            f"{directory} has no {CONFIG_FILE}; it is not a diffcontrol checkpoint."
+        )
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path} is corrupt (not valid JSON: {exc}).") from exc
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or "config" not in meta:
+        raise CheckpointError(f"{path} is not a {FORMAT} config.")
+    return meta
+
+
+def load_checkpoint(
+    directory: str | Path,
+    method: str | None = None,
+    task: str | None = None,
+    device: str | torch.device = "cpu",
+) -> Policy:
+    """Build the policy a checkpoint describes and load its weights (in eval mode).
+
+    Args:
+        method, task: if given, the checkpoint must be for them.
+    """
+    from policy.registry import build_policy
+
+    directory = Path(directory)
+    meta = read_checkpoint_config(directory)
+    if method is not None and meta["method"] != method:
+        raise CheckpointError(
+            f"{directory} is a checkpoint of method {meta['method']!r}, not {method!r}."
+        )
+    if task is not None and meta["task"] != task:
+        raise CheckpointError(
+            f"{directory} is a checkpoint for task {meta['task']!r}, not {task!r}."
+        )
+    try:
+        config = PolicyConfig.from_dict(meta["config"])
+        policy = build_policy(config)
+    except PolicyError as exc:
+        raise CheckpointError(
+            f"{directory}/{CONFIG_FILE} describes an invalid policy: {exc}"
+        ) from exc
+    weights_path = directory / WEIGHTS_FILE
+    if not weights_path.exists():
+        raise CheckpointError(f"{directory} has no {WEIGHTS_FILE}.")
+    try:
+        tensors = load_file(str(weights_path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{weights_path} is truncated or corrupt ({exc}).") from exc
+    tensors = {k: v.float() if v.is_floating_point() else v for k, v in tensors.items()}
+    try:
+        policy.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[0]
+        raise CheckpointError(
+            f"{weights_path} does not fit the policy in its config: {first}"
+        ) from exc
+    policy.load_normalizer_stats(meta["normalizer"])
+    policy.checkpoint_meta = meta
+    return policy.to(device).eval()

@@ -1,0 +1,218 @@
+"""Training windows cut from a replay buffer.
+
+A replay buffer is Diffusion Policy's layout: per-step arrays concatenated over episodes and
+`episode_ends`, the cumulative episode lengths. Window t of an episode is actions[t : t + W]
+and its previous window, the one a policy executing h actions per call generated h steps
+earlier, is actions[t - h : t - h + W]. Indices past an episode's end repeat its last action
+and indices before its start its first, as Diffusion Policy pads.
+
+Batches are gathered with array indexing rather than one item at a time, which keeps a
+two-core CPU busy with the network rather than with Python.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policy.errors import DatasetError
+
+
+class WindowDataset:
+    """Windows for training, from arrays of one replay buffer.
+
+    Args:
+        action: (N, A) raw actions; row t is the command issued at step t.
+        episode_ends: (E,) cumulative episode lengths, the last equal to N.
+        window: W.
+        execution_horizon: h, the offset of the previous window.
+        state: (N, S) low-dimensional observations, or None.
+        image: (N, H, H, 3) uint8 camera frames, or None.
+        episode_lang: (E, L) one sentence embedding per episode, or None.
+        target_pos, ee_pos: (N, 3) auxiliary labels (ModAttn), or None.
+        full_windows_only: use only steps whose window and previous window both lie inside
+            the episode (no padding), e.g. for the toy task whose episodes are long enough.
+    """
+
+    def __init__(
+        self,
+        action: np.ndarray,
+        episode_ends: np.ndarray,
+        window: int,
+        execution_horizon: int,
+        state: np.ndarray | None = None,
+        image: np.ndarray | None = None,
+        episode_lang: np.ndarray | None = None,
+        target_pos: np.ndarray | None = None,
+        ee_pos: np.ndarray | None = None,
+        full_windows_only: bool = False,
+    ) -> None:
+        action = np.asarray(action, dtype=np.float32)
+        ends = np.asarray(episode_ends, dtype=np.int64)
+        if action.ndim != 2 or len(action) == 0:
+            raise DatasetError(
+                f"`action` should be a non-empty (N, A) array. Got shape {action.shape}."
+            )
+        if (
+            ends.ndim != 1
+            or len(ends) == 0
+            or ends[-1] != len(action)
+            or np.any(np.diff(ends) <= 0)
+        ):
+            raise DatasetError(
+                f"`episode_ends` should be increasing and end at N={len(action)}. Got {ends[:5]}...{ends[-1:]}."
+            )
+        if not np.isfinite(action).all():
+            raise DatasetError("The dataset's actions contain NaN or infinite values.")
+        n = len(action)
+        for name, arr in (
+            ("state", state),
+            ("image", image),
+            ("target_pos", target_pos),
+            ("ee_pos", ee_pos),
+        ):
+            if arr is not None and len(arr) != n:
+                raise DatasetError(f"`{name}` has {len(arr)} rows but `action` has {n}.")
+        if episode_lang is not None and len(episode_lang) != len(ends):
+            raise DatasetError(
+                f"`episode_lang` has {len(episode_lang)} rows for {len(ends)} episodes."
+            )
+        self.window = window
+        self.execution_horizon = execution_horizon
+        self.action = torch.from_numpy(action)
+        self.state = (
+            None if state is None else torch.from_numpy(np.asarray(state, dtype=np.float32))
+        )
+        self.image = None if image is None else torch.from_numpy(np.ascontiguousarray(image))
+        self.lang = (
+            None
+            if episode_lang is None
+            else torch.from_numpy(np.asarray(episode_lang, dtype=np.float32))
+        )
+        self.target_pos = (
+            None
+            if target_pos is None
+            else torch.from_numpy(np.asarray(target_pos, dtype=np.float32))
+        )
+        self.ee_pos = (
+            None if ee_pos is None else torch.from_numpy(np.asarray(ee_pos, dtype=np.float32))
+        )
+        self.episode_ends = ends
+        starts = np.concatenate([[0], ends[:-1]])
+        self.episode_of_step = torch.from_numpy(np.repeat(np.arange(len(ends)), ends - starts))
+        self.start_of_step = torch.from_numpy(np.repeat(starts, ends - starts))
+        self.end_of_step = torch.from_numpy(np.repeat(ends, ends - starts))
+        steps = np.arange(n)
+        if full_windows_only:
+            s, e = self.start_of_step.numpy(), self.end_of_step.numpy()
+            keep = (steps - execution_horizon >= s) & (steps + window <= e)
+            steps = steps[keep]
+            if len(steps) == 0:
+                raise DatasetError(
+                    f"No step has a complete window (W={window}) and previous window (h={execution_horizon}); "
+                    "the episodes are too short."
+                )
+        self.indices = torch.from_numpy(steps)
+        self.fingerprint = _fingerprint(action, ends)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def _window_rows(self, t: torch.Tensor, offset: int) -> torch.Tensor:
+        rows = t[:, None] + offset + torch.arange(self.window)[None, :]
+        lo = self.start_of_step[t][:, None]
+        hi = self.end_of_step[t][:, None] - 1
+        return torch.maximum(torch.minimum(rows, hi), lo)
+
+    def batch(self, positions: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The batch for dataset positions (B,) (indices into `self.indices`)."""
+        t = self.indices[positions]
+        out = {
+            "action": self.action[self._window_rows(t, 0)],
+            "prev_action": self.action[self._window_rows(t, -self.execution_horizon)],
+        }
+        if self.state is not None:
+            out["state"] = self.state[t]
+        if self.image is not None:
+            out["image"] = self.image[t].permute(0, 3, 1, 2).float().div_(255.0)
+        if self.lang is not None:
+            out["lang"] = self.lang[self.episode_of_step[t]]
+        if self.target_pos is not None:
+            out["target_pos"] = self.target_pos[t]
+        if self.ee_pos is not None:
+            out["ee_pos"] = self.ee_pos[t]
+        return out
+
+    def iter_batches(
+        self, batch_size: int, epoch: int, seed: int = 0, rank: int = 0, world_size: int = 1
+    ) -> Iterator[dict[str, torch.Tensor]]:
+        """One epoch of shuffled batches; with several processes each gets a disjoint share
+        of the same permutation (as DistributedSampler does)."""
+        gen = torch.Generator().manual_seed(seed * 100_003 + epoch)
+        perm = torch.randperm(len(self), generator=gen)
+        per_rank = len(perm) // world_size
+        perm = perm[rank * per_rank : (rank + 1) * per_rank]
+        for i in range(0, len(perm) - batch_size + 1 if len(perm) >= batch_size else 1, batch_size):
+            yield self.batch(perm[i : i + batch_size])
+
+
+def _fingerprint(action: np.ndarray, ends: np.ndarray) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(ends).tobytes())
+    h.update(np.ascontiguousarray(action).tobytes())
+    return h.hexdigest()[:16]
+
+
+REQUIRED_KEYS = ("data/action", "meta/episode_ends")
+
+
+def load_replay_buffer(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Read a zarr replay buffer into memory.
+
+    Returns `action`, `episode_ends` and each of `keys` found under `data/` (e.g. "image",
+    "ee_pose", "target_pos"), plus per-episode `instruction` and `seed` if present, and the
+    root attributes under `attrs`. Missing, empty or inconsistent stores raise DatasetError.
+    """
+    import zarr
+
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"No dataset at {path}. Make one with `diffcontrol collect`.")
+    try:
+        root = zarr.open_group(str(path), mode="r")
+    except Exception as exc:  # zarr raises several types for a non-store
+        raise DatasetError(f"{path} is not a zarr dataset ({type(exc).__name__}: {exc}).") from exc
+    for key in REQUIRED_KEYS:
+        if key not in root:
+            raise DatasetError(f"The dataset at {path} has no {key!r}; is it a replay buffer?")
+    try:
+        out: dict = {"episode_ends": np.asarray(root["meta/episode_ends"][:], dtype=np.int64)}
+        n = int(out["episode_ends"][-1]) if len(out["episode_ends"]) else 0
+        if n == 0:
+            raise DatasetError(f"The dataset at {path} holds no complete episode.")
+        out["action"] = np.asarray(root["data/action"][:n])
+        for key in keys:
+            if f"data/{key}" not in root:
+                raise DatasetError(f"The dataset at {path} has no 'data/{key}'.")
+            out[key] = np.asarray(root[f"data/{key}"][:n])
+        e = len(out["episode_ends"])
+        for key in ("instruction", "seed"):
+            if f"meta/{key}" in root:
+                out[key] = np.asarray(root[f"meta/{key}"][:e])
+        out["attrs"] = dict(root.attrs)
+    except DatasetError:
+        raise
+    except Exception as exc:
+        raise DatasetError(
+            f"The dataset at {path} could not be read: {type(exc).__name__}: {exc}"
+        ) from exc
+    for key in ("action", *keys):
+        if len(out[key]) < n:
+            raise DatasetError(
+                f"The dataset at {path} is truncated: 'data/{key}' has {len(out[key])} of {n} rows."
+            )
+    return out

@@ -1,0 +1,151 @@
+"""Running a policy in a closed loop: windows in, the first h actions out.
+
+`WindowExecutor` is what an environment loop talks to. It is reset per episode, produces a
+window for each observation, hands back the first `execution_horizon` actions of it, and keeps
+the window it generated as the condition of the next call (the state that makes Diff-Control
+stateful; stateless methods ignore it). Inputs and outputs are numpy arrays.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from policy.base import Policy
+from policy.errors import ConfigError
+
+
+class WindowExecutor:
+    """Closed-loop execution of one policy.
+
+    Args:
+        policy: a trained policy (put in eval mode here).
+        device: where the network runs.
+        seed: makes the sampled windows of an episode reproducible.
+        denoising_steps: overrides the diffusion methods' inference steps.
+    """
+
+    def __init__(
+        self,
+        policy: Policy,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        denoising_steps: int | None = None,
+    ) -> None:
+        self.policy = policy.to(device).eval()
+        self.device = torch.device(device)
+        self.config = policy.config
+        self.seed = seed
+        self.denoising_steps = denoising_steps
+        self.generator = torch.Generator(device="cpu")
+        self.reset()
+
+    @property
+    def execution_horizon(self) -> int:
+        return self.config.execution_horizon
+
+    @property
+    def method(self) -> str:
+        return self.config.method
+
+    def reset(self, prev_window: np.ndarray | None = None, seed: int | None = None) -> None:
+        """Start an episode. `prev_window` (W, A) gives the policy a history to start from
+        (the toy's rollouts do); by default the first window has none."""
+        if seed is not None:
+            self.seed = seed
+        if self.seed is not None:
+            self.generator.manual_seed(int(self.seed))
+        else:
+            self.generator.seed()
+        self.prev_window = None if prev_window is None else self._check_window(prev_window)
+        self.last_window: np.ndarray | None = None
+        self.last_samples: np.ndarray | None = None
+        self.last_latency_ms = float("nan")
+        self.calls = 0
+
+    def _check_window(self, window: np.ndarray) -> np.ndarray:
+        window = np.asarray(window, dtype=np.float32)
+        want = (self.config.window, self.config.action_dim)
+        if window.shape != want:
+            raise ConfigError(f"A window should have shape {want} (W, A). Got {window.shape}.")
+        if not np.isfinite(window).all():
+            raise ConfigError("The previous window contains NaN or infinite values.")
+        return window
+
+    def _obs_batch(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        cfg = self.config
+        out: dict[str, torch.Tensor] = {}
+        need = []
+        if cfg.state_dim:
+            need.append("state")
+        if cfg.image_size is not None:
+            need.append("image")
+        if cfg.lang_dim is not None:
+            need.append("lang")
+        for key in need:
+            if key not in obs:
+                raise ConfigError(
+                    f"The {cfg.method} policy needs observation {key!r}; got {', '.join(sorted(obs)) or 'nothing'}."
+                )
+        if cfg.state_dim:
+            out["state"] = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32)).reshape(
+                1, -1
+            )
+        if cfg.image_size is not None:
+            image = np.asarray(obs["image"])
+            if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+                raise ConfigError(
+                    f"`image` should be an (H, W, 3) uint8 array. Got {image.dtype} {image.shape}."
+                )
+            out["image"] = (
+                torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
+            )
+        if cfg.lang_dim is not None:
+            out["lang"] = torch.as_tensor(np.asarray(obs["lang"], dtype=np.float32)).reshape(1, -1)
+        return {k: v.to(self.device) for k, v in out.items()}
+
+    def sample(
+        self,
+        obs: dict[str, np.ndarray],
+        num_samples: int = 1,
+        prev_window: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(N, W, A) sampled windows for one observation, conditioned on `prev_window` (or on
+        the executor's own previous window if None), without changing the executor's state."""
+        prev = self.prev_window if prev_window is None else self._check_window(prev_window)
+        batch = self._obs_batch(obs)
+        prev_t = None
+        if prev is not None and self.policy.uses_history:
+            prev_t = torch.from_numpy(prev)[None].to(self.device)
+        kwargs = {}
+        if self.policy.stochastic and self.denoising_steps is not None:
+            kwargs["steps"] = int(self.denoising_steps)
+        with torch.no_grad():
+            windows = self.policy.sample(
+                batch,
+                num_samples=num_samples,
+                prev_action=prev_t,
+                generator=self.generator,
+                **kwargs,
+            )
+        return windows[0].cpu().numpy()
+
+    def plan(self, obs: dict[str, np.ndarray], num_samples: int = 1) -> np.ndarray:
+        """Generate the next window (W, A) and make it the condition of the next call.
+
+        With num_samples > 1 the first sample is executed and all are kept in `last_samples`
+        for display."""
+        start = time.perf_counter()
+        samples = self.sample(obs, num_samples=max(1, num_samples))
+        self.last_latency_ms = (time.perf_counter() - start) * 1000.0
+        self.last_samples = samples
+        self.last_window = samples[0]
+        self.prev_window = samples[0]
+        self.calls += 1
+        return samples[0]
+
+    def act(self, obs: dict[str, np.ndarray], num_samples: int = 1) -> np.ndarray:
+        """(h, A): the actions to execute before the next call."""
+        return self.plan(obs, num_samples)[: self.execution_horizon]

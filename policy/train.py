@@ -1,0 +1,282 @@
+"""Training any method: AdamW, warm-up + cosine learning rate, EMA, checkpoints, resume.
+
+One loop serves all five methods: it optimises `policy.trainable_parameters()` (for
+Diff-Control's stage two, only the transition model) on `policy(batch)`, the method's loss.
+Every `checkpoint_every` steps it writes the inference checkpoint (EMA weights) and a
+`training_state.pt` beside it with everything needed to resume: raw weights, optimiser, LR
+schedule, EMA and step. Rerunning the same command after an interruption continues from there.
+
+Under `torchrun` (several processes) the policy is wrapped in DistributedDataParallel (gloo on
+the CPU, NCCL on a GPU), each process takes its share of every epoch, and process 0 alone
+writes checkpoints and logs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from diffusers.optimization import get_scheduler
+from diffusers.training_utils import EMAModel
+from tqdm.auto import tqdm
+
+from policy.base import Policy
+from policy.checkpoint import LOG_FILE, save_checkpoint
+from policy.dataset import WindowDataset
+from policy.errors import CheckpointError, ConfigError
+
+STATE_FILE = "training_state.pt"
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings.
+
+    Attributes:
+        steps: optimiser steps in total (a resumed run stops at the same total).
+        batch_size: windows per step and process.
+        lr: peak AdamW learning rate (the original Diff-Control used 1e-4).
+        weight_decay: AdamW weight decay (original: 1e-6).
+        warmup_steps: linear warm-up before the cosine decay.
+        ema_power: EMA warm-up power (original: 0.75); 0 disables EMA.
+        grad_clip: max gradient norm, or 0 for none.
+        checkpoint_every: steps between checkpoints (and at the end).
+        log_every: steps between lines of train_log.jsonl.
+        seed: seeds initial noise, batch order and diffusion noise.
+        half_weights: store the inference checkpoint in float16.
+    """
+
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    warmup_steps: int = 100
+    ema_power: float = 0.75
+    grad_clip: float = 1.0
+    checkpoint_every: int = 500
+    log_every: int = 25
+    seed: int = 0
+    half_weights: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(
+                    f"`{name}` should be at least 1. Got {name}={getattr(self, name)}."
+                )
+        if self.lr <= 0:
+            raise ConfigError(f"`lr` should be positive. Got lr={self.lr}.")
+
+
+def resolve_device(name: str) -> torch.device:
+    """'cpu', 'cuda' or 'cuda:N', checked against what this machine has."""
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(
+            f"--device {name} was asked for but this machine has no CUDA GPU (use --device cpu)."
+        )
+    if name != "cpu" and not name.startswith("cuda"):
+        raise ConfigError(f"Unknown device {name!r}; use cpu or cuda.")
+    return torch.device(name)
+
+
+def distributed_context(device: torch.device) -> tuple[int, int]:
+    """(rank, world_size); initialises the process group when launched by torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return dist.get_rank(), world
+
+
+def train(
+    policy: Policy,
+    dataset: WindowDataset,
+    config: TrainConfig,
+    out_dir: str | Path,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+    extra_meta: dict | None = None,
+) -> dict:
+    """Train `policy` in place; resumes from `out_dir/training_state.pt` if it exists.
+
+    Returns a summary: final step, last logged loss, seconds spent in this call.
+    """
+    out_dir = Path(out_dir)
+    device = torch.device(device)
+    rank, world = distributed_context(device)
+    torch.manual_seed(config.seed + rank)
+    policy.to(device).train()
+    params = list(policy.trainable_parameters())
+    if not params:
+        raise ConfigError("The policy has no trainable parameters.")
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    schedule = get_scheduler(
+        "cosine",
+        optimizer,
+        num_warmup_steps=min(config.warmup_steps, config.steps // 4),
+        num_training_steps=config.steps,
+    )
+    ema = (
+        EMAModel(params, power=config.ema_power, use_ema_warmup=True)
+        if config.ema_power > 0
+        else None
+    )
+    step = 0
+    state_path = out_dir / STATE_FILE
+    if state_path.exists():
+        step = _resume(state_path, policy, optimizer, schedule, ema, config)
+    model: torch.nn.Module = policy
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(policy)
+    steps_per_epoch = max(1, len(dataset) // world // config.batch_size)
+    meta = {"train_config": asdict(config), "world_size": world, **(extra_meta or {})}
+    log_path = out_dir / LOG_FILE
+    if rank == 0:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        _truncate_log(log_path, step)
+    started = time.time()
+    last_loss = float("nan")
+    bar = tqdm(
+        total=config.steps,
+        initial=step,
+        desc=f"train {policy.config.method}",
+        unit="step",
+        disable=not progress or rank != 0,
+        dynamic_ncols=True,
+    )
+    running = None
+    while step < config.steps:
+        epoch = step // steps_per_epoch
+        for batch in dataset.iter_batches(config.batch_size, epoch, config.seed, rank, world):
+            if step >= config.steps:
+                break
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            loss = model(batch)
+            if not torch.isfinite(loss):
+                raise ConfigError(f"The loss became {loss.item()} at step {step}; lower --lr.")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if config.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+            optimizer.step()
+            schedule.step()
+            if ema is not None:
+                ema.step(params)
+            step += 1
+            value = loss.item()
+            running = value if running is None else 0.95 * running + 0.05 * value
+            bar.update(1)
+            bar.set_postfix(loss=f"{running:.4f}", lr=f"{schedule.get_last_lr()[0]:.1e}")
+            if rank == 0 and (step % config.log_every == 0 or step == config.steps):
+                last_loss = running
+                with log_path.open("a") as f:
+                    f.write(
+                        json.dumps(
+                            {
+                                "step": step,
+                                "loss": round(running, 6),
+                                "lr": schedule.get_last_lr()[0],
+                                "elapsed_s": round(time.time() - started, 2),
+                            }
+                        )
+                        + "\n"
+                    )
+            if step % config.checkpoint_every == 0 or step == config.steps:
+                if rank == 0:
+                    _save(
+                        out_dir,
+                        policy,
+                        optimizer,
+                        schedule,
+                        ema,
+                        params,
+                        step,
+                        dataset,
+                        config,
+                        meta,
+                    )
+                if world > 1:
+                    torch.distributed.barrier()
+    bar.close()
+    if ema is not None:
+        ema.copy_to(params)  # leave the policy holding the weights used for inference
+    policy.eval()
+    return {"step": step, "loss": last_loss, "seconds": round(time.time() - started, 2)}
+
+
+def _save(out_dir, policy, optimizer, schedule, ema, params, step, dataset, config, meta) -> None:
+    state = {
+        "step": step,
+        "policy_config": policy.config.to_dict(),
+        "model": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
+        "optimizer": optimizer.state_dict(),
+        "schedule": schedule.state_dict(),
+        "ema": ema.state_dict() if ema is not None else None,
+    }
+    tmp = out_dir / (STATE_FILE + ".tmp")
+    torch.save(state, tmp)
+    if ema is not None:
+        ema.store(params)
+        ema.copy_to(params)
+    try:
+        save_checkpoint(
+            out_dir,
+            policy,
+            training_steps=step,
+            dataset_fingerprint=dataset.fingerprint,
+            half=config.half_weights,
+            extra=meta,
+        )
+    finally:
+        if ema is not None:
+            ema.restore(params)
+    os.replace(tmp, out_dir / STATE_FILE)
+
+
+def _resume(path: Path, policy, optimizer, schedule, ema, config: TrainConfig) -> int:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(
+            f"{path} is corrupt and cannot be resumed from ({exc}); delete it to start over."
+        ) from exc
+    if state.get("policy_config") != policy.config.to_dict():
+        raise CheckpointError(
+            f"{path} belongs to a run with another policy config; use a new --out or delete it."
+        )
+    policy.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    schedule.load_state_dict(state["schedule"])
+    if ema is not None and state.get("ema") is not None:
+        ema.load_state_dict(state["ema"])
+    step = int(state["step"])
+    if step > config.steps:
+        raise CheckpointError(f"{path} is already at step {step}, past --steps {config.steps}.")
+    return step
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop log lines past `step` (written after the checkpoint a run resumes from)."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= step:
+                keep.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    path.write_text("".join(k + "\n" for k in keep))
+
+
+def count_parameters(policy: Policy) -> dict[str, int]:
+    total = sum(p.numel() for p in policy.parameters())
+    trainable = sum(p.numel() for p in policy.trainable_parameters())
+    return {"total": total, "trainable": trainable}

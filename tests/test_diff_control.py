@@ -1,0 +1,94 @@
+"""Diff-Control's defining properties: equal to its base at initialisation, and a stage two
+that trains only the transition model."""
+
+import pytest
+import torch
+
+from policy.diff_control import DiffControlPolicy
+from policy.errors import ConfigError
+from tests.policy_helpers import random_batch, tiny_policy
+
+
+@pytest.fixture
+def base():
+    policy = tiny_policy("diffusion_policy", seed=1, action_dim=2, state_dim=3)
+    # Perturb the base away from its initialisation, as a trained base would be.
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return policy
+
+
+def test_fresh_diff_control_predicts_exactly_the_base_noise(base):
+    dc = DiffControlPolicy.from_base(base)
+    torch.manual_seed(0)
+    for _ in range(5):
+        x = torch.randn(6, 8, 2)
+        t = torch.randint(0, 20, (6,))
+        obs = {"state": torch.randn(6, 3)}
+        prev = torch.randn(6, 8, 2) * 3
+        eps_base = base.predict_noise(x, t, base.encode_obs(obs))
+        eps_dc = dc.predict_noise(x, t, dc.encode_obs(obs), prev)
+        assert torch.equal(eps_base, eps_dc)
+
+
+def test_fresh_diff_control_samples_what_the_base_samples(base):
+    dc = DiffControlPolicy.from_base(base)
+    obs = {"state": torch.randn(2, 3)}
+    a = base.sample(obs, num_samples=3, generator=torch.Generator().manual_seed(7))
+    b = dc.sample(
+        obs,
+        num_samples=3,
+        prev_action=torch.randn(2, 8, 2),
+        generator=torch.Generator().manual_seed(7),
+    )
+    assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_the_transition_copy_starts_from_the_base_weights(base):
+    dc = DiffControlPolicy.from_base(base)
+    for (name, p_base), p_copy in zip(
+        base.unet.down.named_parameters(), dc.transition.down.parameters(), strict=True
+    ):
+        assert torch.equal(p_base, p_copy), name
+
+
+def test_stage_two_changes_the_copy_and_leaves_the_base_bit_identical(base):
+    dc = DiffControlPolicy.from_base(base)
+    before = {k: v.clone() for k, v in dc.state_dict().items()}
+    params = list(dc.trainable_parameters())
+    assert all(p.requires_grad for p in params)
+    assert not any(p.requires_grad for p in dc.base_parameters())
+    optimizer = torch.optim.AdamW(params, lr=1e-3)
+    ids = {id(p) for group in optimizer.param_groups for p in group["params"]}
+    assert ids == {id(p) for p in dc.transition.parameters()}
+    for step in range(5):
+        loss = dc.compute_loss(random_batch(dc.config, batch=8, seed=step))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    after = dc.state_dict()
+    changed = {k for k in after if not torch.equal(before[k], after[k])}
+    assert changed, "the transition model did not train"
+    assert all(k.startswith("transition.") for k in changed), sorted(changed)[:5]
+    # the zero convolutions have moved off zero: the copy now steers the base
+    assert dc.transition.zero_mid.weight.abs().sum() > 0
+
+
+def test_without_a_previous_window_the_first_window_comes_from_the_base(base):
+    dc = DiffControlPolicy.from_base(base)
+    with torch.no_grad():
+        for p in dc.transition.parameters():
+            p.add_(0.1)
+    obs = {"state": torch.randn(1, 3)}
+    a = base.sample(obs, generator=torch.Generator().manual_seed(3))
+    b = dc.sample(obs, prev_action=None, generator=torch.Generator().manual_seed(3))
+    c = dc.sample(obs, prev_action=torch.ones(1, 8, 2), generator=torch.Generator().manual_seed(3))
+    assert torch.allclose(a, b, atol=1e-6)
+    assert not torch.allclose(a, c, atol=1e-3)
+
+
+def test_a_previous_window_of_the_wrong_shape_is_rejected(base):
+    dc = DiffControlPolicy.from_base(base)
+    with pytest.raises(ConfigError, match=r"prev_action should have shape \(1, 8, 2\)"):
+        dc.sample({"state": torch.randn(1, 3)}, prev_action=torch.zeros(1, 7, 2))
