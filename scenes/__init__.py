@@ -5,7 +5,12 @@ This package never imports torch; what it exchanges with `policy` is numpy array
 
 from __future__ import annotations
 
+import os
 from typing import Any
+
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    # Offscreen rendering on a machine without a display; must be set before mujoco loads.
+    os.environ["MUJOCO_GL"] = "egl"
 
 import gymnasium
 

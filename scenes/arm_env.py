@@ -46,6 +46,10 @@ class ArmTaskEnv(gymnasium.Env):
     task = ""
     # Reachable box of TCP positions, (2, 3) low/high in metres; targets are clipped to it.
     workspace = np.array([[0.2, -0.4, 0.0], [0.8, 0.4, 0.6]])
+    # ... intersected with a ball the arm can reach with the tool pointing down: centred
+    # below the shoulder by the tool's length, radius measured by IK (a little margin kept).
+    reach_centre = np.array([0.0, 0.0, -0.14])
+    reach_radius = 0.82
     # Nominal start of the TCP and how far each episode's start is randomised from it.
     start_pos = np.array([0.36, 0.0, 0.40])
     start_jitter = np.array([0.04, 0.08, 0.04])
@@ -204,6 +208,10 @@ class ArmTaskEnv(gymnasium.Env):
         """A finite (7,) action moved into the reachable workspace and the tilt limits."""
         out = action.copy()
         out[:3] = np.clip(out[:3], self.workspace[0], self.workspace[1])
+        offset = out[:3] - self.reach_centre
+        dist = np.linalg.norm(offset)
+        if dist > self.reach_radius:
+            out[:3] = self.reach_centre + offset * (self.reach_radius / dist)
         out[3:5] = np.clip(wrap_angle(out[3:5]), -MAX_TILT, MAX_TILT)
         out[5] = wrap_angle(out[5])
         out[6] = np.clip(out[6], 0.0, 1.0)

@@ -87,6 +87,8 @@ class DrumEnv(ArmTaskEnv):
 
     task = "drum"
     workspace = np.array([[0.25, -0.35, 0.05], [0.75, 0.35, 0.55]])
+    reach_centre = np.array([0.0, 0.0, 0.163 - 0.30])  # shoulder height - stick length
+    reach_radius = 0.82
 
     def __init__(
         self, image_size: int = 96, camera: bool = True, render_mode: str | None = None

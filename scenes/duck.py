@@ -143,6 +143,8 @@ class DuckEnv(ArmTaskEnv):
 
     task = "duck"
     workspace = np.array([[0.25, -0.35, 0.02], [0.80, 0.35, 0.55]])
+    reach_centre = np.array([0.0, 0.0, 0.163 - 0.26])  # shoulder height - handle length
+    reach_radius = 0.87
 
     def __init__(
         self, image_size: int = 96, camera: bool = True, render_mode: str | None = None

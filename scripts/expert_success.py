@@ -1,0 +1,50 @@
+"""Success rate and episode length of the scripted experts over many seeds.
+
+    python scripts/expert_success.py [--seeds 100] [--task duck drum]
+
+Prints one line per task; the camera is off (it does not change the physics).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import scenes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=100)
+    parser.add_argument("--task", nargs="+", default=["duck", "drum"])
+    args = parser.parse_args()
+    for task in args.task:
+        env = scenes.make(task, camera=False)
+        policy = scenes.expert(env)
+        lengths, failed = [], []
+        start = time.perf_counter()
+        for seed in range(args.seeds):
+            obs, info = env.reset(seed=seed)
+            steps = 0
+            while True:
+                obs, _, terminated, truncated, info = env.step(policy(obs, info))
+                steps += 1
+                if terminated or truncated:
+                    break
+            lengths.append(steps)
+            if not info["success"]:
+                failed.append(f"{seed} ({info['failure'] or 'no success'})")
+        wall = time.perf_counter() - start
+        print(
+            f"{task}: {args.seeds - len(failed)}/{args.seeds} seeds succeed; episode length "
+            f"{np.mean(lengths):.1f} +- {np.std(lengths):.1f} steps (min {min(lengths)}, "
+            f"max {max(lengths)}); {wall:.1f} s without camera"
+            + (f"; failed seeds: {', '.join(failed)}" if failed else "")
+        )
+        env.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,200 @@
+"""`diffcontrol collect`: the dataset layout, resuming after an interruption, refusals."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from app.cli import main
+from scenes.dataset import append_episode, collect, open_dataset
+from scenes.errors import DatasetError
+
+SIZE = 32  # small images keep the test fast; the layout is the same at 96
+
+
+def check_dataset(path: Path, task: str, episodes: int) -> zarr.Group:
+    group = open_dataset(path)
+    ends = group["meta/episode_ends"][:]
+    assert group.attrs["task"] == task and group.attrs["image_size"] == SIZE
+    assert ends.shape == (episodes,) and ends.dtype == np.int64
+    assert np.all(np.diff(ends) > 0) and ends[0] > 0
+    rows = int(ends[-1])
+    assert group["data/image"].shape == (rows, SIZE, SIZE, 3)
+    assert group["data/image"].dtype == np.uint8
+    for key, dim in (("action", 7), ("ee_pose", 7), ("target_pos", 3)):
+        assert group[f"data/{key}"].shape == (rows, dim)
+    assert group["meta/instruction"].shape == (episodes,)
+    assert group["meta/seed"].shape == (episodes,)
+    assert all(isinstance(s, str) and s for s in group["meta/instruction"][:])
+    return group
+
+
+def test_collect_writes_the_replay_buffer_layout(tmp_path):
+    out = tmp_path / "drum.zarr"
+    result = collect("drum", 2, out, seed=5, image_size=SIZE, progress=False)
+    assert result.episodes == 2 and result.new_episodes == 2
+    group = check_dataset(out, "drum", 2)
+    assert list(group["meta/seed"][:]) == [5, 6]
+    # Action at row t is the command issued at step t; the pose at row t+1 has followed it
+    # (except on strikes, whose target lies below the drum head the stick stops on).
+    action, pose = group["data/action"][:], group["data/ee_pose"][:]
+    end = group["meta/episode_ends"][0]
+    error = np.linalg.norm(pose[1:end, :3] - action[: end - 1, :3], axis=1)
+    assert np.median(error) < 0.002 and np.mean(error < 0.005) > 0.8
+
+
+def test_interrupted_collection_resumes_into_a_valid_dataset(tmp_path):
+    out = tmp_path / "duck.zarr"
+
+    def stop_after_two(count):
+        if count == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        collect("duck", 4, out, image_size=SIZE, progress=False, on_episode=stop_after_two)
+    check_dataset(out, "duck", 2)
+
+    # A crash in the middle of writing the third episode: its rows are there, its end is not
+    # (plus the fill value a resize leaves behind before the end is written).
+    group = zarr.open_group(str(out), mode="r+")
+    rows = group["data/action"].shape[0]
+    for key in ("image", "action", "ee_pose", "target_pos"):
+        arr = group[f"data/{key}"]
+        arr.resize((rows + 17, *arr.shape[1:]))
+    group["meta/episode_ends"].resize((3,))
+
+    first_two = group["data/action"][:rows]
+    result = collect("duck", 4, out, image_size=SIZE, progress=False)
+    assert result.new_episodes == 2
+    group = check_dataset(out, "duck", 4)
+    np.testing.assert_array_equal(group["data/action"][:rows], first_two)
+    assert len(set(group["meta/seed"][:])) == 4
+
+
+def test_killed_collection_process_resumes(tmp_path):
+    out = tmp_path / "drum.zarr"
+    cmd = [
+        sys.executable,
+        "-m",
+        "app.cli",
+        "collect",
+        "--task",
+        "drum",
+        "--episodes",
+        "30",
+        "--out",
+        str(out),
+        "--image-size",
+        str(SIZE),
+        "--no-progress",
+    ]
+    env = dict(os.environ, MUJOCO_GL="egl")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 50
+        while time.time() < deadline:
+            time.sleep(0.05)
+            try:
+                if zarr.open_group(str(out), mode="r")["meta/episode_ends"].shape[0] >= 1:
+                    break
+            except Exception:
+                continue
+        time.sleep(0.3)  # land somewhere inside the next episode's writes
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    done = zarr.open_group(str(out), mode="r")["meta/episode_ends"].shape[0]
+    assert 1 <= done < 30
+    assert (
+        main(
+            [
+                "collect",
+                "--task",
+                "drum",
+                "--episodes",
+                str(done + 1),
+                "--out",
+                str(out),
+                "--image-size",
+                str(SIZE),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    check_dataset(out, "drum", done + 1)
+
+
+def test_other_tasks_dataset_is_refused(tmp_path, capsys):
+    out = tmp_path / "drum.zarr"
+    collect("drum", 1, out, image_size=SIZE, progress=False)
+    code = main(
+        [
+            "collect",
+            "--task",
+            "duck",
+            "--episodes",
+            "1",
+            "--out",
+            str(out),
+            "--image-size",
+            str(SIZE),
+        ]
+    )
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "holds a 'drum' dataset" in err and "Traceback" not in err
+    check_dataset(out, "drum", 1)  # untouched
+    with pytest.raises(DatasetError, match="--image-size 32"):
+        collect("drum", 2, out, image_size=96, progress=False)
+
+
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_a_path_that_is_not_a_dataset_is_refused(tmp_path, capsys, kind):
+    out = tmp_path / "thing"
+    if kind == "file":
+        out.write_bytes(os.urandom(100))
+    else:
+        out.mkdir()
+        (out / "notes.txt").write_text("my notes")
+    code = main(["collect", "--task", "duck", "--episodes", "1", "--out", str(out)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "not a" in err and "Traceback" not in err
+    if kind == "folder":
+        assert (out / "notes.txt").read_text() == "my notes"
+
+
+def test_bad_episode_count_is_a_clear_error(tmp_path, capsys):
+    assert (
+        main(["collect", "--task", "drum", "--episodes", "0", "--out", str(tmp_path / "x.zarr")])
+        == 2
+    )
+    assert "--episodes must be at least 1" in capsys.readouterr().err
+
+
+def test_append_episode_writes_the_end_last(tmp_path):
+    """The episode end is what makes rows count: without it they are dropped on resume."""
+    from scenes.dataset import open_for_writing
+
+    group = open_for_writing(tmp_path / "d.zarr", "drum", SIZE)
+    steps = 3
+    episode = {
+        "image": np.zeros((steps, SIZE, SIZE, 3), np.uint8),
+        "action": np.ones((steps, 7)),
+        "ee_pose": np.ones((steps, 7)),
+        "target_pos": np.ones((steps, 3)),
+        "instruction": "hit the drum three times",
+        "seed": 0,
+    }
+    append_episode(group, episode)
+    append_episode(group, episode)
+    assert list(group["meta/episode_ends"][:]) == [3, 6]
