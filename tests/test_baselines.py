@@ -21,6 +21,16 @@ ACTION_LOW = torch.tensor([0.2, -0.4, 0.05, -3.1, -0.2, -1.0, 0.0])
 ACTION_HIGH = torch.tensor([0.7, 0.4, 0.6, 3.1, 0.2, 1.0, 1.0])
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny networks: one thread is as fast alone and far faster on a shared, busy CPU
+    (two OpenMP threads waiting for each other on an oversubscribed machine)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def make_policy(method: str, tiny: bool = True, image_size: int | None = 32, window: int = 8):
     torch.manual_seed(0)
     config = PolicyConfig(

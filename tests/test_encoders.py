@@ -17,6 +17,17 @@ from policy.language import (
 )
 from policy.vision import ResNet18GN
 
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny networks: one thread is as fast alone and far faster on a shared, busy CPU
+    (two OpenMP threads waiting for each other on an oversubscribed machine)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 # ---- vision -------------------------------------------------------------------------------
 
 
