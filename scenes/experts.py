@@ -61,27 +61,37 @@ class DuckExpert(_Expert):
         self.approach_height = rng.uniform(0.05, 0.08)  # bowl floor above the surface
         self.standoff = LADLE_RADIUS + rng.uniform(0.05, 0.07)
         self.depth = rng.uniform(0.066, 0.078)  # bowl floor below the surface
-        self.approach_speed = rng.uniform(0.2, 0.3)
+        self.approach_speed = rng.uniform(0.15, 0.25)
         self.descend_speed = rng.uniform(0.08, 0.12)
         self.slide_speed = rng.uniform(0.08, 0.12)
-        self.lift_speed = rng.uniform(0.09, 0.14)
+        self.lift_speed = rng.uniform(0.08, 0.12)
         self.lift_height = rng.uniform(0.10, 0.15)
         self.tilt = rng.uniform(-0.05, 0.05, 2)
         self.pause = int(rng.integers(0, 3))
         self.surface = env.surface_z
         self.lift_xy: np.ndarray | None = None
-        # The scoop direction is fixed once, from where the duck is at the start.
+        # The bowl must fit between the duck and the tank wall: the room it needs.
+        margin = LADLE_RADIUS + 0.025
+        self.room = np.array([env.tank_bounds[0, :2] + margin, env.tank_bounds[1, :2] - margin])
+        # The scoop direction is fixed once, from where the duck is at the start: the drawn
+        # one, or the nearest direction whose start point behind the duck leaves the bowl
+        # room (a duck near the robot-side wall is scooped from the side).
         duck = env.duck_pos[:2]
-        base_angle = np.arctan2(duck[1], duck[0])
-        self.yaw = base_angle + self.angle_offset
-        self.u = np.array([np.cos(self.yaw), np.sin(self.yaw)])
+        base_angle = np.arctan2(duck[1], duck[0]) + self.angle_offset
+        for turn in sorted(np.arange(-1.8, 1.81, 0.1), key=abs):
+            u = np.array([np.cos(base_angle + turn), np.sin(base_angle + turn)])
+            behind = duck - u * self.standoff
+            if np.all(behind >= self.room[0]) and np.all(behind <= self.room[1]):
+                break
+        self.yaw = base_angle + turn
+        self.u = u
         self.target = obs["ee_pose"][:3].copy()
 
     def _act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
         env = self.env
         tcp = self.target
         duck = env.duck_pos[:2] + 0.3 * env.duck_velocity()[:2]  # a little look-ahead
-        behind = duck - self.u * self.standoff
+        behind = np.clip(duck - self.u * self.standoff, self.room[0], self.room[1])
         if self.phase == "approach":
             goal = np.array([*behind, self.surface + self.approach_height])
             self.target = _toward(tcp, goal, self.approach_speed * self.dt)

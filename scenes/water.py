@@ -19,6 +19,7 @@ sink. This model adds, on the duck body only:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -94,51 +95,55 @@ class WaterModel:
 
     def current_at(self, xy: np.ndarray) -> np.ndarray:
         """(3,) velocity of the current at a horizontal position, fading towards walls."""
-        vel = self.current_speed * np.array(
-            [np.cos(self.current_angle), np.sin(self.current_angle), 0.0]
-        )
+        vel = [
+            self.current_speed * math.cos(self.current_angle),
+            self.current_speed * math.sin(self.current_angle),
+        ]
         margin, keep = self.params.wall_margin, self.params.wall_keep
         for axis in range(2):
-            to_low = xy[axis] - self.bounds[0, axis]
-            to_high = self.bounds[1, axis] - xy[axis]
             # The water slows towards a wall, so a duck is not pinned where no ladle fits.
             if vel[axis] < 0:
-                vel[axis] *= np.clip((to_low - keep) / (margin - keep), 0.0, 1.0)
-            elif vel[axis] > 0:
-                vel[axis] *= np.clip((to_high - keep) / (margin - keep), 0.0, 1.0)
-        return vel
+                room = float(xy[axis]) - self.bounds[0, axis]
+            else:
+                room = self.bounds[1, axis] - float(xy[axis])
+            vel[axis] *= min(max((room - keep) / (margin - keep), 0.0), 1.0)
+        return np.array([vel[0], vel[1], 0.0])
 
     def apply(self, data: mujoco.MjData, dt: float) -> None:
         """Advance the current by dt and write this instant's water forces into data/model."""
         p = self.params
+        body = self.body_id
         self.current_angle += self.current_turn * dt
-        rot = data.xmat[self.body_id].reshape(3, 3)
-        world_points = data.xpos[self.body_id] + self.points @ rot.T
-        depth = self.surface_z - world_points[:, 2]
+        rot = data.xmat[body].reshape(3, 3)
+        centre = data.xpos[body]
+        world_points = self.points @ rot.T
+        world_points += centre
         # Each point is a cell of height `spacing`: partly wet cells give a smooth force.
-        wet = np.clip(depth / self.spacing + 0.5, 0.0, 1.0)
-        self.submerged = float(wet.mean())
+        wet = (self.surface_z - world_points[:, 2]) * (1.0 / self.spacing) + 0.5
+        np.clip(wet, 0.0, 1.0, out=wet)
+        self.submerged = submerged = float(wet.mean())
 
-        force = np.zeros(3)
-        torque = np.zeros(3)
-        com = data.xipos[self.body_id]
-        if self.submerged > 0:
-            lift = np.zeros((len(self.points), 3))
-            lift[:, 2] = self.point_force * wet
-            force += lift.sum(axis=0)
-            torque += np.cross(world_points - com, lift).sum(axis=0)
+        wrench = np.zeros(6)
+        if submerged > 0:
+            # Buoyancy is vertical: r x (0, 0, f) = (r_y f, -r_x f, 0), summed over points.
+            lift = self.point_force * wet
+            arm = world_points - data.xipos[body]
+            wrench[2] = lift.sum()
+            wrench[3] = arm[:, 1] @ lift
+            wrench[4] = -(arm[:, 0] @ lift)
 
-        centre = data.xpos[self.body_id]
-        water = self.current_at(centre[:2]) + self._wake(data, centre)
+        water = self.current_at(centre) + self._wake(data, centre)
         self.water_velocity = water
-        drag = self.submerged * p.linear_drag
+        drag = submerged * p.linear_drag
         # Damping acts on the duck's own velocity; adding drag * v_water makes it relative.
-        force[:2] += drag * water[:2]
-        self.model.dof_damping[self.dof : self.dof + 2] = drag + p.air_drag
-        self.model.dof_damping[self.dof + 2] = self.submerged * p.vertical_drag + p.air_drag
-        self.model.dof_damping[self.dof + 3 : self.dof + 6] = p.angular_drag
-        data.xfrc_applied[self.body_id, :3] = force
-        data.xfrc_applied[self.body_id, 3:] = torque
+        wrench[0] = drag * water[0]
+        wrench[1] = drag * water[1]
+        damping = self.model.dof_damping
+        dof = self.dof
+        damping[dof] = damping[dof + 1] = drag + p.air_drag
+        damping[dof + 2] = submerged * p.vertical_drag + p.air_drag
+        damping[dof + 3 : dof + 6] = p.angular_drag
+        data.xfrc_applied[body] = wrench
 
     def _wake(self, data: mujoco.MjData, centre: np.ndarray) -> np.ndarray:
         p = self.params
@@ -148,8 +153,8 @@ class WaterModel:
         vel = np.zeros(6)
         mujoco.mj_objectVelocity(self.model, data, mujoco.mjtObj.mjOBJ_SITE, self.bowl_site, vel, 0)
         offset = centre[:2] - bowl[:2]
-        dist = np.linalg.norm(offset)
-        weight = np.exp(-0.5 * (dist / p.wake_radius) ** 2)
+        dist = math.hypot(offset[0], offset[1])
+        weight = math.exp(-0.5 * (dist / p.wake_radius) ** 2)
         wake = np.zeros(3)
         wake[:2] = p.wake_gain * weight * vel[3:5]
         if vel[5] < 0 and dist > 1e-6:
