@@ -61,6 +61,7 @@ def test_reset_and_step_give_the_documented_observation_and_info(env):
     assert u.instruction in scenes.task_config(u.task).instructions
 
 
+@pytest.mark.filterwarnings("ignore:.*(symmetric|infinity).*")
 def test_check_env_passes(env):
     check_env(env.unwrapped, skip_render_check=True)
 
@@ -143,9 +144,10 @@ def test_occluder_blocks_the_camera(drum):
 
 
 def test_image_size_224_on_request():
-    env = scenes.make("drum", image_size=224)
+    env = scenes.make("drum", image_size=224, render_mode="rgb_array")
     obs, _ = env.reset(seed=0)
     assert obs["image"].shape == (224, 224, 3)
+    np.testing.assert_array_equal(env.render(), obs["image"])
     env.close()
     with pytest.raises(SceneError, match="image_size"):
         scenes.make("drum", image_size=3)
