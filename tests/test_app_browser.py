@@ -1,0 +1,214 @@
+"""The web app in a real browser: Debian's chromium driven by playwright, headless.
+
+The page renders through SwiftShader (no GPU), which is slow while the server streams, so
+the app streams at 1 Hz here. viser's <label> does not point at its input, so inputs are
+found through their row. Screenshots are kept in test-artifacts/browser/.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+CHROMIUM = Path("/usr/bin/chromium")
+if not CHROMIUM.exists():
+    pytest.skip(
+        "Debian's chromium is not installed (/usr/bin/chromium); "
+        "./install.sh --test or apt-get install chromium installs it",
+        allow_module_level=True,
+    )
+playwright_api = pytest.importorskip("playwright.sync_api", reason="pip install playwright")
+
+from app.web.policies import PolicyBook  # noqa: E402
+from app.web.server import DemoApp, duck_position  # noqa: E402
+
+pytestmark = pytest.mark.browser
+ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "browser"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+VIEWPORT = {"width": 960, "height": 640}
+
+
+def no_checkpoints(task: str) -> dict[str, str | None]:
+    return {}
+
+
+@pytest.fixture(scope="module")
+def app():
+    app = DemoApp(
+        task="duck", port=0, stream_hz=1.0, policies=PolicyBook(availability=no_checkpoints)
+    )
+    yield app
+    app.stop()
+
+
+@pytest.fixture(scope="module")
+def page(app):
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    with playwright_api.sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        )
+        page = browser.new_page(viewport=VIEWPORT)
+        page.set_default_timeout(60_000)
+        page.goto(f"http://127.0.0.1:{app.port}/")
+        page.get_by_role("button", name="Run").wait_for()
+        yield page
+        browser.close()
+
+
+def row(page, label: str):
+    """The panel row whose label reads `label` (label -> <p> -> label column -> row)."""
+    return page.get_by_text(label, exact=True).locator("xpath=../../..")
+
+
+def png_pixels(png: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def wait_for(predicate, timeout: float = 40.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_page_loads_and_the_3d_view_is_drawn(app, page):
+    page.locator("canvas").first.wait_for()
+    client = next(iter(app.server.get_clients().values()), None)
+    assert client is not None, "the page did not connect to the server"
+    time.sleep(3)  # meshes arrive over the websocket, then SwiftShader draws them
+    shot = page.locator("canvas").first.screenshot(path=str(ARTIFACTS / "page.png"))
+    pixels = png_pixels(shot)
+    colours = np.unique(pixels.reshape(-1, 3) // 16, axis=0)
+    # A blank or one-colour canvas has a handful of colours; the robot, tank and table many.
+    assert len(colours) > 40, f"the 3D view looks blank ({len(colours)} colours)"
+    assert pixels.std() > 10
+
+
+def test_typing_an_instruction_and_pressing_run_starts_a_run(app, page):
+    box = row(page, "Instruction").locator("input")
+    box.fill("scoop the duck out of the water")
+    box.press("Enter")
+    wait_for(
+        lambda: app.panel.instruction.value == "scoop the duck out of the water",
+        what="the text to arrive",
+    )
+    page.get_by_role("button", name="Run").click()
+    wait_for(lambda: app.session.steps > 0, what="the run to start")
+    status = row(page, "Status").locator("input")
+    wait_for(lambda: status.input_value() in ("running", "success"), what="the page to say running")
+
+
+# Reads the pixels of the camera <img> through a 2D canvas: no WebGL frame needed, which is
+# much faster than a screenshot under SwiftShader.
+_IMG_PIXELS_JS = """img => {
+    const c = document.createElement('canvas');
+    c.width = img.naturalWidth; c.height = img.naturalHeight;
+    const ctx = c.getContext('2d');
+    ctx.drawImage(img, 0, 0);
+    return Array.from(ctx.getImageData(0, 0, c.width, c.height).data);
+}"""
+
+
+def _camera_image(page) -> np.ndarray:
+    image = page.get_by_text("Robot camera", exact=True).locator("xpath=..").locator("img")
+    size = image.evaluate("img => [img.naturalHeight, img.naturalWidth]")
+    rgba = np.array(image.evaluate(_IMG_PIXELS_JS), dtype=np.uint8)
+    return rgba.reshape(size[0], size[1], 4)[..., :3]
+
+
+def test_occlude_camera_changes_the_camera_image(app, page):
+    before = _camera_image(page)
+    row(page, "Occlude camera").locator("input").check()
+    wait_for(lambda: app.session.readouts().occluded, what="the occluder to move")
+
+    def changed() -> bool:
+        after = _camera_image(page)
+        return (
+            after.shape == before.shape
+            and np.abs(after.astype(int) - before.astype(int)).mean() > 20
+        )
+
+    wait_for(changed, what="the camera image in the page to change")
+    from PIL import Image
+
+    Image.fromarray(_camera_image(page)).save(ARTIFACTS / "camera-occluded.png")
+    row(page, "Occlude camera").locator("input").uncheck()
+    wait_for(lambda: not app.session.readouts().occluded, what="the occluder to go away")
+
+
+def _project(client, canvas_box, point: np.ndarray) -> tuple[float, float]:
+    """Page pixel of a world point seen by the client's camera (three.js conventions)."""
+    cam = client.camera
+    position, look_at, up = (
+        np.asarray(v, dtype=float) for v in (cam.position, cam.look_at, cam.up_direction)
+    )
+    forward = (look_at - position) / np.linalg.norm(look_at - position)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    true_up = np.cross(right, forward)
+    d = np.asarray(point, dtype=float) - position
+    depth = d @ forward
+    tan = np.tan(cam.fov / 2)
+    aspect = canvas_box["width"] / canvas_box["height"]
+    x_ndc = (d @ right) / (depth * tan * aspect)
+    y_ndc = (d @ true_up) / (depth * tan)
+    return (
+        canvas_box["x"] + (x_ndc + 1) / 2 * canvas_box["width"],
+        canvas_box["y"] + (1 - y_ndc) / 2 * canvas_box["height"],
+    )
+
+
+def test_dragging_the_duck_gizmo_moves_the_duck(app, page):
+    app.panel.reset.value = True  # a fresh, still episode: the duck stays where it is put
+    session = app.session
+    env = session.unwrapped
+    start = duck_position(env)
+    client = next(iter(app.server.get_clients().values()))
+    # Look down at the duck from the far side of the tank (the arm is behind it), close by
+    # so the gizmo is large on screen.
+    eye = start + np.array([0.4, 0.0, 0.4])
+    client.camera.look_at = start
+    client.camera.position = eye
+    wait_for(
+        lambda: np.linalg.norm(np.asarray(client.camera.position) - eye) < 1e-3,
+        what="the browser camera to move",
+    )
+    time.sleep(1)
+    box = page.locator("canvas").first.bounding_box()
+    scale = app.duck_gizmo.scale
+    # Grab the gizmo's y arrow two thirds along, pull it 6 cm further along y.
+    grab = _project(client, box, start + np.array([0.0, 0.65 * scale, 0.0]))
+    drop = _project(client, box, start + np.array([0.0, 0.65 * scale + 0.06, 0.0]))
+    page.mouse.move(*grab)
+    page.mouse.down()
+    for alpha in np.linspace(0.2, 1.0, 5):
+        page.mouse.move(
+            grab[0] + alpha * (drop[0] - grab[0]), grab[1] + alpha * (drop[1] - grab[1])
+        )
+        time.sleep(0.1)
+    page.mouse.up()
+    wait_for(
+        lambda: duck_position(env)[1] > start[1] + 0.02,
+        timeout=20,
+        what="the duck to move in the simulation",
+    )
+    moved = duck_position(env) - start
+    assert abs(moved[0]) < 0.02, f"dragging along y moved the duck along x: {moved}"
+    page.screenshot(path=str(ARTIFACTS / "after-drag.png"))
