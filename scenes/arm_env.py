@@ -8,6 +8,7 @@ inverse kinematics and runs `substeps` physics steps (10 Hz control over 500 Hz 
 
 from __future__ import annotations
 
+import numbers
 from typing import Any
 
 import gymnasium
@@ -31,7 +32,6 @@ from scenes.world import (
 
 # Roll and pitch of the tool are limited to this tilt from pointing straight down (rad).
 MAX_TILT = 0.6
-IMAGE_SIZES = (96, 224)
 
 
 class ArmTaskEnv(gymnasium.Env):
@@ -57,8 +57,10 @@ class ArmTaskEnv(gymnasium.Env):
     def __init__(
         self, image_size: int = 96, camera: bool = True, render_mode: str | None = None
     ) -> None:
-        if image_size not in IMAGE_SIZES and not (
-            isinstance(image_size, int) and 16 <= image_size <= 480
+        if (
+            isinstance(image_size, bool)
+            or not isinstance(image_size, numbers.Integral)
+            or not 16 <= image_size <= 480
         ):
             raise SceneError(f"image_size must be an integer in 16..480, got {image_size!r}.")
         if render_mode not in (None, "rgb_array"):

@@ -163,3 +163,22 @@ def test_hit_counter_debounces_a_bouncing_signal():
     assert counter.hits == 2 and not counter.active
     counter.reset()
     assert sum(counter.update(f, dt) for f in [1.5] * 100) == 0, "light resting is no hit"
+
+
+def test_time_limit_truncates_with_a_reason(drum):
+    obs, _ = drum.reset(seed=3)
+    limit = scenes.task_config("drum").max_episode_steps
+    for step in range(limit):
+        obs, _, terminated, truncated, info = drum.step(obs["ee_pose"])
+        assert not terminated
+        assert truncated == (step == limit - 1)
+    assert info["failure"] == "time limit" and not info["success"]
+
+
+def test_a_duck_out_of_the_tank_is_a_failure(duck):
+    obs, _ = duck.reset(seed=0)
+    u = duck.unwrapped
+    adr = u.duck_qpos
+    u.data.qpos[adr : adr + 3] = [0.9, 0.0, 0.1]  # on the table behind the tank
+    _, _, terminated, _, info = duck.step(obs["ee_pose"])
+    assert terminated and info["failure"] == "duck left the tank" and not info["success"]
