@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from app.presets import method_options
+from app.presets import VISION_WIDTH, method_options
 from policy.config import PolicyConfig
 from policy.dataset import WindowDataset, load_replay_buffer
 
@@ -69,6 +69,7 @@ def robot_dataset(task: str, method: str, data: str) -> tuple[PolicyConfig, Wind
         image_size=image_size,
         lang_dim=int(lang.shape[1]),
         embedding_model=EMBEDDING_MODEL,
+        vision_width=VISION_WIDTH,
         method_options=method_options(task, method),
     )
     dataset = WindowDataset(

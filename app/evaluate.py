@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.checkpoints import load_executor
 
+    if args.task == "cosine" and (args.occlude or args.instruction):
+        raise CliError("--occlude and --instruction apply to duck and drum, not cosine.")
     if args.trials < 1 or args.samples < 1:
         raise CliError("--trials and --samples should be at least 1.")
     if args.steps is not None and args.steps < 1:
@@ -84,3 +86,14 @@ def run(args: argparse.Namespace) -> int:
             )
     sys.stdout.flush()
     return 0
+
+
+def _check_instruction(task: str, text: str) -> None:
+    from app.web.instructions import check_instruction
+    from policy.language import get_text_encoder
+    from scenes import task_config
+
+    verdict = check_instruction(text, task_config(task).instructions, get_text_encoder())
+    if not verdict.ok:
+        raise CliError(verdict.message)
+    print(verdict.message, file=sys.stderr)

@@ -11,16 +11,21 @@ from typing import Any
 # U-Net widths: small for the 1-D toy, larger for the arm's 7-D windows.
 UNET = {
     "cosine": {"down_dims": [32, 64, 128], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 32},
-    "duck": {"down_dims": [64, 128, 256], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 64},
-    "drum": {"down_dims": [64, 128, 256], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 64},
+    "duck": {"down_dims": [32, 64, 128], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 32},
+    "drum": {"down_dims": [32, 64, 128], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 32},
 }
 
 TRAIN: dict[str, dict[str, Any]] = {
     # steps, batch size and learning rate per task; Diff-Control's stage two uses the same.
-    "cosine": {"steps": 2500, "batch_size": 128, "lr": 1e-3, "warmup_steps": 100},
-    "duck": {"steps": 6000, "batch_size": 64, "lr": 3e-4, "warmup_steps": 200},
-    "drum": {"steps": 6000, "batch_size": 64, "lr": 3e-4, "warmup_steps": 200},
+    "cosine": {"steps": 2000, "batch_size": 128, "lr": 1e-3, "warmup_steps": 100},
+    "duck": {"steps": 3000, "batch_size": 32, "lr": 3e-4, "warmup_steps": 200},
+    "drum": {"steps": 3000, "batch_size": 32, "lr": 3e-4, "warmup_steps": 200},
 }
+
+# Channels of the first ResNet-18 stage (64 in the real ResNet-18). 16 keeps a training step
+# at about 0.2 s for a batch of 32 96x96 frames on one CPU core, so that each run fits in the
+# 45 minutes a CPU-only reproduction is allowed.
+VISION_WIDTH = 16
 
 DIFFUSION_METHODS = ("diffusion_policy", "diff_control")
 

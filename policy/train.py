@@ -153,8 +153,13 @@ def train(
     )
     running = None
     while step < config.steps:
-        epoch = step // steps_per_epoch
-        for batch in dataset.iter_batches(config.batch_size, epoch, config.seed, rank, world):
+        epoch, done_in_epoch = divmod(step, steps_per_epoch)
+        batches = dataset.iter_batches(config.batch_size, epoch, config.seed, rank, world)
+        # A resumed run skips the batches its epoch had already used, so it replays exactly
+        # what an uninterrupted run would have done.
+        for _ in range(done_in_epoch):
+            next(batches, None)
+        for batch in batches:
             if step >= config.steps:
                 break
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
@@ -219,6 +224,7 @@ def _save(out_dir, policy, optimizer, schedule, ema, params, step, dataset, conf
         "optimizer": optimizer.state_dict(),
         "schedule": schedule.state_dict(),
         "ema": ema.state_dict() if ema is not None else None,
+        "rng": torch.get_rng_state(),
     }
     tmp = out_dir / (STATE_FILE + ".tmp")
     torch.save(state, tmp)
@@ -256,6 +262,8 @@ def _resume(path: Path, policy, optimizer, schedule, ema, config: TrainConfig) -
     schedule.load_state_dict(state["schedule"])
     if ema is not None and state.get("ema") is not None:
         ema.load_state_dict(state["ema"])
+    if state.get("rng") is not None:
+        torch.set_rng_state(state["rng"])
     step = int(state["step"])
     if step > config.steps:
         raise CheckpointError(f"{path} is already at step {step}, past --steps {config.steps}.")

@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+import torch
+
+from policy.dataset import WindowDataset, load_replay_buffer
+from policy.errors import DatasetError
+
+
+def make(full=False):
+    # two episodes: 0..9 and 100..105, action = step value
+    action = np.concatenate([np.arange(10), 100 + np.arange(6)])[:, None].astype(np.float32)
+    return WindowDataset(
+        action,
+        np.array([10, 16]),
+        window=4,
+        execution_horizon=2,
+        state=action.copy(),
+        full_windows_only=full,
+    )
+
+
+def test_windows_and_previous_windows_follow_the_replay_buffer_convention():
+    ds = make()
+    b = ds.batch(torch.tensor([3]))  # step 3
+    assert b["action"][0, :, 0].tolist() == [3, 4, 5, 6]
+    assert b["prev_action"][0, :, 0].tolist() == [1, 2, 3, 4]
+    assert b["state"][0, 0] == 3
+
+
+def test_windows_are_padded_inside_their_own_episode():
+    ds = make()
+    end = ds.batch(torch.tensor([8]))
+    assert end["action"][0, :, 0].tolist() == [8, 9, 9, 9]  # never crosses into episode 2
+    start = ds.batch(torch.tensor([10]))
+    assert start["prev_action"][0, :, 0].tolist() == [100, 100, 100, 101]
+
+
+def test_full_windows_only_skips_padded_steps():
+    ds = make(full=True)
+    steps = ds.indices.tolist()
+    assert steps == [2, 3, 4, 5, 6, 12]
+
+
+def test_epochs_split_across_processes_without_overlap():
+    ds = make()
+    a = torch.cat([b["state"] for b in ds.iter_batches(2, epoch=0, rank=0, world_size=2)])
+    b = torch.cat([b["state"] for b in ds.iter_batches(2, epoch=0, rank=1, world_size=2)])
+    assert not set(a[:, 0].tolist()) & set(b[:, 0].tolist())
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"episode_ends": np.array([10, 15])}, "episode_ends"),
+        ({"state": np.zeros((3, 1))}, "has 3 rows"),
+        ({"action": np.full((16, 1), np.nan)}, "NaN"),
+    ],
+)
+def test_inconsistent_arrays_are_rejected(kwargs, match):
+    args = {"action": np.zeros((16, 1)), "episode_ends": np.array([10, 16])}
+    args.update(kwargs)
+    with pytest.raises(DatasetError, match=match):
+        WindowDataset(window=4, execution_horizon=2, **args)
+
+
+def test_missing_or_foreign_stores_are_reported(tmp_path):
+    with pytest.raises(DatasetError, match="No dataset at"):
+        load_replay_buffer(tmp_path / "none.zarr")
+    junk = tmp_path / "junk.zarr"
+    junk.write_text("hello")
+    with pytest.raises(DatasetError):
+        load_replay_buffer(junk)
+
+
+def test_a_zarr_replay_buffer_is_read(tmp_path):
+    import zarr
+
+    root = zarr.open_group(str(tmp_path / "d.zarr"), mode="w")
+    root.create_array("data/action", data=np.arange(12, dtype=np.float32).reshape(6, 2))
+    root.create_array("data/ee_pose", data=np.zeros((6, 7), dtype=np.float32))
+    root.create_array("meta/episode_ends", data=np.array([4, 6], dtype=np.int64))
+    root.attrs["task"] = "drum"
+    buf = load_replay_buffer(tmp_path / "d.zarr", keys=("ee_pose",))
+    assert buf["action"].shape == (6, 2) and buf["ee_pose"].shape == (6, 7)
+    assert buf["attrs"]["task"] == "drum"
+    with pytest.raises(DatasetError, match="no 'data/image'"):
+        load_replay_buffer(tmp_path / "d.zarr", keys=("image",))

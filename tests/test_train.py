@@ -1,0 +1,132 @@
+"""Training: resumes exactly after an interruption; stage two keeps the base; DDP on gloo."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from policy.checkpoint import load_checkpoint
+from policy.dataset import WindowDataset
+from policy.diff_control import DiffControlPolicy
+from policy.train import STATE_FILE, TrainConfig, train
+from scenes import cosine
+from tests.policy_helpers import tiny_policy
+
+
+def toy_dataset():
+    arrays = cosine.episodes(4, seed=0)
+    return WindowDataset(
+        arrays["action"],
+        arrays["episode_ends"],
+        8,
+        4,
+        state=arrays["state"],
+        full_windows_only=True,
+    )
+
+
+CFG = dict(steps=20, batch_size=16, lr=1e-3, warmup_steps=2, checkpoint_every=10, log_every=5)
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
+    ds = toy_dataset()
+    reference = tiny_policy(seed=0)
+    train(reference, ds, TrainConfig(**CFG), tmp_path / "ref", progress=False)
+
+    interrupted = tiny_policy(seed=0)
+    original = WindowDataset.iter_batches
+    count = {"n": 0}
+
+    def flaky(self, *args, **kwargs):
+        for batch in original(self, *args, **kwargs):
+            count["n"] += 1
+            if count["n"] == 16:  # after the step-10 checkpoint, before step 20
+                raise KeyboardInterrupt
+            yield batch
+
+    monkeypatch.setattr(WindowDataset, "iter_batches", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        train(interrupted, ds, TrainConfig(**CFG), tmp_path / "run", progress=False)
+    monkeypatch.setattr(WindowDataset, "iter_batches", original)
+    assert (tmp_path / "run" / STATE_FILE).exists()
+    assert load_checkpoint(tmp_path / "run").checkpoint_meta["training_steps"] == 10
+
+    resumed = tiny_policy(seed=99)  # different init: everything must come from the state file
+    summary = train(resumed, ds, TrainConfig(**CFG), tmp_path / "run", progress=False)
+    assert summary["step"] == 20
+    for (k, a), b in zip(
+        reference.state_dict().items(), resumed.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b), k
+    steps = [
+        json.loads(line)["step"]
+        for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()
+    ]
+    assert steps == [5, 10, 15, 20]  # no duplicated lines from the lost steps 11-15
+
+
+def test_stage_two_training_leaves_the_base_weights_bit_identical(tmp_path):
+    ds = toy_dataset()
+    base = tiny_policy(seed=0)
+    train(base, ds, TrainConfig(**{**CFG, "steps": 10}), tmp_path / "base", progress=False)
+    dc = DiffControlPolicy.from_base(base)
+    before = {k: v.clone() for k, v in dc.state_dict().items() if not k.startswith("transition.")}
+    train(dc, ds, TrainConfig(**{**CFG, "steps": 10}), tmp_path / "dc", progress=False)
+    loaded = load_checkpoint(tmp_path / "dc", method="diff_control")
+    for k, v in before.items():
+        assert torch.equal(loaded.state_dict()[k], v), k
+    assert not torch.equal(
+        loaded.transition.zero_mid.weight, torch.zeros_like(loaded.transition.zero_mid.weight)
+    )
+
+
+def test_resuming_with_another_config_is_refused(tmp_path):
+    ds = toy_dataset()
+    train(tiny_policy(), ds, TrainConfig(**{**CFG, "steps": 10}), tmp_path / "run", progress=False)
+    from policy.errors import CheckpointError
+
+    other = tiny_policy(window=16, horizon=8)
+    with pytest.raises(CheckpointError, match="another policy config"):
+        train(
+            other,
+            WindowDataset(ds.action.numpy(), ds.episode_ends, 16, 8, state=ds.state.numpy()),
+            TrainConfig(**CFG),
+            tmp_path / "run",
+            progress=False,
+        )
+
+
+def test_ddp_with_two_gloo_processes_trains_and_writes_one_checkpoint(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        "-m",
+        "app.cli",
+        "train",
+        "--task",
+        "cosine",
+        "--method",
+        "diffusion_policy",
+        "--out",
+        str(tmp_path / "ddp"),
+        "--steps",
+        "6",
+        "--batch-size",
+        "16",
+        "--episodes",
+        "8",
+        "--no-progress",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    meta = json.loads((tmp_path / "ddp" / "config.json").read_text())
+    assert meta["world_size"] == 2 and meta["training_steps"] == 6
+    lines = (tmp_path / "ddp" / "train_log.jsonl").read_text().splitlines()
+    assert json.loads(lines[-1])["step"] == 6 and len(lines) == len(set(lines))
