@@ -34,25 +34,35 @@ def tiny_executor(task: str, method: str, device: str = "cpu"):
     from policy.registry import build_policy
     from policy.runner import WindowExecutor
 
-    config = PolicyConfig(
-        method=method,
-        task=task,
-        action_dim=7,
-        window=16,
-        execution_horizon=8,
-        state_dim=7,
-        image_size=96,
-        lang_dim=384,
-        vision_width=8,
-        method_options={
-            "unet": {"down_dims": [16, 32], "step_embed_dim": 16},
-            "inference_steps": 3,
-        },
-    )
+    options = {"unet": {"down_dims": [16, 32], "step_embed_dim": 16}, "inference_steps": 3}
+    if task == "cosine":  # the toy: y_t in, the next W values out
+        config = PolicyConfig(
+            method=method,
+            task=task,
+            action_dim=1,
+            state_dim=1,
+            image_size=None,
+            lang_dim=None,
+            method_options=options,
+        )
+        values = np.cos(np.linspace(0, 2 * np.pi, 64))[:, None]
+    else:
+        config = PolicyConfig(
+            method=method,
+            task=task,
+            action_dim=7,
+            window=16,
+            execution_horizon=8,
+            state_dim=7,
+            image_size=96,
+            lang_dim=384,
+            vision_width=8,
+            method_options=options,
+        )
+        rng = np.random.default_rng(0)
+        values = np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]) + 0.05 * rng.normal(size=(64, 7))
     policy = build_policy(config)
-    rng = np.random.default_rng(0)
-    poses = np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]) + 0.05 * rng.normal(size=(64, 7))
-    policy.fit_normalizers(poses, poses)
+    policy.fit_normalizers(values, values)
     return WindowExecutor(policy, device=device, seed=0)
 
 
@@ -239,6 +249,26 @@ def test_task_switch_rebuilds_the_scene(app):
     session.sync()
     assert session.task == "duck" and app.duck_gizmo is not None
     assert panel.duck_height.visible and not panel.hits.visible
+
+
+def test_cosine_mode_samples_both_policies_at_the_point(app):
+    panel, session, cosine = app.panel, app.session, app.cosine
+    panel.task.value = "Cosine toy"
+    session.sync()
+    assert session.task == "cosine" and app.scene is None and cosine.folder.visible
+    assert not panel.run.visible and not panel.occlude.visible
+    panel.samples.value = 6
+    cosine.phase.value = 2.0  # on the falling branch
+    for method in ("diffusion_policy", "diff_control"):
+        assert cosine.last_samples[method].shape == (6, 24, 1)
+    assert (
+        "Diffusion Policy: " in cosine.summary.content
+        and "Diff-Control: " in cosine.summary.content
+    )
+    assert "orange: Diffusion Policy" in panel.legend.content
+    panel.task.value = "Duck scoop"
+    session.sync()
+    assert not cosine.folder.visible and app.scene is not None
 
 
 def test_policy_run_draws_samples_compare_and_previous_window(duck):

@@ -75,8 +75,11 @@ class CosineView:
         for method, row in ROWS.items():
             pts = curve_points(phases, y, row)
             self._nodes.append(
-                server.scene.add_spline_catmull_rom(
-                    f"/cosine/{method}/curve", points=pts, color=(60, 60, 60), thickness=0.006
+                server.scene.add_line_segments(
+                    f"/cosine/{method}/curve",
+                    points=np.stack([pts[:-1], pts[1:]], axis=1),
+                    colors=(60, 60, 60),
+                    thickness=0.006,
                 )
             )
             self._nodes.append(
@@ -87,11 +90,13 @@ class CosineView:
                     anchor="bottom-left",
                 )
             )
-        server.initial_camera.position = (1.6, -3.6, 0.75)
-        server.initial_camera.look_at = (1.6, 0.0, 0.75)
+        # Centred a little right of the curves: the panel covers the right of the page.
+        eye, target = (2.05, -3.1, 0.75), (2.05, 0.0, 0.75)
+        server.initial_camera.position = eye
+        server.initial_camera.look_at = target
         for client in server.get_clients().values():
-            client.camera.position = (1.6, -3.6, 0.75)
-            client.camera.look_at = (1.6, 0.0, 0.75)
+            client.camera.position = eye
+            client.camera.look_at = target
         self.draw_samples()
 
     def hide(self) -> None:
@@ -161,8 +166,7 @@ class CosineView:
 
     def _sample(self, method: str, phase: float, y_now: float, n: int) -> np.ndarray:
         executor = self.session.policies.executor("cosine", method)
-        if self.session.denoising_steps is not None:
-            executor.denoising_steps = self.session.denoising_steps
+        executor.denoising_steps = self.session.steps_for(executor)
         obs = {"state": np.array([y_now], dtype=np.float32)}
         # The true history: the window a policy following the curve made h steps ago.
         prev = (

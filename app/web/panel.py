@@ -7,6 +7,7 @@ commands to it. Labels here are what the tests and the docs refer to.
 
 from __future__ import annotations
 
+import re
 import threading
 
 import numpy as np
@@ -107,8 +108,9 @@ class Panel:
             self.samples.on_update(
                 lambda event: session.set_options(num_samples=int(self.samples.value))
             )
+            # Until it is moved, each policy uses its own configured number of steps.
             self.denoising = gui.add_slider(
-                "Denoising steps", min=1, max=100, step=1, initial_value=16
+                "Denoising steps", min=1, max=100, step=1, initial_value=10
             )
             self.denoising.on_update(
                 lambda event: session.set_options(denoising_steps=int(self.denoising.value))
@@ -196,7 +198,9 @@ class Panel:
         by_reason: dict[str, list[str]] = {}
         for m, why in available.items():
             if why is not None and not (task == "cosine" and m == "expert"):
-                by_reason.setdefault(why, []).append(METHOD_LABELS[m])
+                # "no checkpoint for duck (expected /path/...)": the path is for the docs.
+                short = re.sub(r"\s*\(expected [^)]*\)", "", why)
+                by_reason.setdefault(short, []).append(METHOD_LABELS[m])
         self.availability.content = "\n".join(
             f"Unavailable: {', '.join(names)} ({why})." for why, names in by_reason.items()
         )
@@ -208,6 +212,8 @@ class Panel:
             self.reset,
             self.occlude,
             self.camera,
+            self.policy,
+            self.compare,
         ):
             handle.visible = robot
         self.hits.visible = task == "drum"
@@ -240,7 +246,7 @@ class Panel:
         if key != self._image_key:
             self._image_key = key
             # Nearest-neighbour enlargement: the same pixels the policy sees, big enough to read.
-            scale = max(1, 288 // max(image.shape[:2]))
+            scale = max(1, 192 // max(image.shape[:2]))
             self.camera.image = np.repeat(np.repeat(image, scale, axis=0), scale, axis=1)
 
     # ---- helpers ------------------------------------------------------------------------
@@ -252,10 +258,18 @@ class Panel:
 
     def _show_legend(self) -> None:
         method = self.session.method
-        lines = [f"{color_name(method)}: {METHOD_LABELS[method]}'s sampled windows"]
-        if self.compare.value:
+        if method == "expert":
+            lines = ["Expert: the scripted demonstrator (no sampled windows)"]
+        else:
+            lines = [f"{color_name(method)}: {METHOD_LABELS[method]}'s sampled windows"]
+        if self.compare.value and self.session.task != "cosine":
             other = compare_partner(method)
             lines.append(f"{color_name(other)}: {METHOD_LABELS[other]}'s windows (Compare)")
+        if self.session.task == "cosine":
+            lines = [
+                f"{color_name('diffusion_policy')}: Diffusion Policy's windows (upper curve)",
+                f"{color_name('diff_control')}: Diff-Control's windows (lower curve)",
+            ]
         lines.append(f"{PREVIOUS_COLOR[1]}: the previous window (Diff-Control's condition)")
         if self.session.task != "cosine":
             lines.append(f"{EXECUTED_COLOR[1]}: the executed end-effector path")

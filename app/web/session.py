@@ -402,7 +402,6 @@ class Session:
         else:
             run.executor = self.policies.executor(self.task, method)
             run.executor.reset()
-            run.executor.denoising_steps = self.denoising_steps
         self.run = run
         self.method = method
         self.status = "running"
@@ -466,6 +465,7 @@ class Session:
 
     def _replan(self, run: _Run) -> None:
         executor = run.executor
+        executor.denoising_steps = self.steps_for(executor)
         obs = self._policy_obs(self.obs, run.embedding)
         prev = None if executor.prev_window is None else np.array(executor.prev_window)
         actions = executor.act(obs, num_samples=max(1, int(self.num_samples)))
@@ -487,7 +487,7 @@ class Session:
             if self.policies.available(self.task).get(other) is None:
                 try:
                     other_exec = self.policies.executor(self.task, other)
-                    other_exec.denoising_steps = self.denoising_steps
+                    other_exec.denoising_steps = self.steps_for(other_exec)
                     plan.compare_method = other
                     plan.compare_samples = other_exec.sample(
                         obs, max(1, int(self.num_samples)), prev_window=prev
@@ -497,6 +497,17 @@ class Session:
         self.last_plan = plan
         if self.view is not None:
             self.view.plan(self, plan)
+
+    def steps_for(self, executor) -> int | None:
+        """The `Denoising steps` setting, within what the executor's policy was trained with
+        (None: the policy's own default)."""
+        if self.denoising_steps is None:
+            return None
+        options = getattr(executor.policy, "options", None)
+        most = getattr(options, "num_train_timesteps", None)
+        return (
+            int(self.denoising_steps) if most is None else min(int(self.denoising_steps), int(most))
+        )
 
 
 def _refresh_obs(env, obs):

@@ -1,0 +1,104 @@
+"""Screenshot of the running demo page, made through Debian's chromium (for the README).
+
+Starts the web app in this process, runs the task for a few seconds with the best policy
+that has a checkpoint (Diff-Control with Compare on, or else the expert), pauses it, opens
+the page in headless chromium and saves a PNG.
+
+    python scripts/screenshot_demo.py                      # docs/img/demo.png, duck task
+    python scripts/screenshot_demo.py --task cosine --out docs/img/demo_cosine.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+INSTRUCTIONS = {"duck": "scoop the duck out of the water", "drum": "hit the drum three times"}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="duck", choices=("duck", "drum", "cosine"))
+    parser.add_argument("--out", type=Path, default=REPO / "docs" / "img" / "demo.png")
+    parser.add_argument(
+        "--seconds", type=float, default=4.0, help="simulated seconds before the shot"
+    )
+    parser.add_argument("--width", type=int, default=1400)
+    parser.add_argument("--height", type=int, default=860)
+    args = parser.parse_args()
+    if not Path(CHROMIUM).exists():
+        print(f"screenshot_demo: {CHROMIUM} is missing (apt-get install chromium)", file=sys.stderr)
+        return 2
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    sys.path.insert(0, str(REPO))
+    from playwright.sync_api import sync_playwright
+
+    from app.web.server import DemoApp
+
+    app = DemoApp(task=args.task, port=0, stream_hz=2.0)
+    try:
+        if args.task != "cosine":
+            stage_run(app, args.task, args.seconds)
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": args.width, "height": args.height})
+            page.set_default_timeout(90_000)
+            page.goto(f"http://127.0.0.1:{app.port}/")
+            page.get_by_text("Task", exact=True).wait_for()
+            page.locator("canvas").first.wait_for()
+            time.sleep(4)  # meshes arrive, SwiftShader draws them
+            # viser warns that WebGL is software-rendered: true here, noise in a picture.
+            warning = page.get_by_text("Software WebGL rendering detected")
+            if warning.count():
+                page.mouse.click(args.width / 2, args.height - 5)
+                page.evaluate(
+                    "() => document.querySelectorAll('.mantine-Notification-root')"
+                    ".forEach(n => n.remove())"
+                )
+            time.sleep(1)
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(args.out))
+            browser.close()
+    finally:
+        app.stop()
+    print(f"screenshot_demo: wrote {args.out}")
+    return 0
+
+
+def stage_run(app, task: str, seconds: float) -> None:
+    """Run the best available policy for `seconds` of simulated time, then pause."""
+    panel, session = app.panel, app.session
+    available = session.policies.available(task)
+    if available.get("diff_control") is None:
+        panel.policy.value = "Diff-Control"
+        panel.compare.value = available.get("diffusion_policy") is None
+    else:
+        panel.policy.value = "Expert"
+    panel.instruction.value = INSTRUCTIONS[task]
+    if not panel.on_run():
+        raise SystemExit(f"screenshot_demo: could not start a run: {panel.feedback.content}")
+    steps = round(seconds / session.control_dt)
+    deadline = time.monotonic() + 20 * seconds + 60
+    while session.steps < steps and session.readouts().status == "running":
+        if time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    panel.pause.value = True
+
+
+if __name__ == "__main__":
+    sys.exit(main())
