@@ -85,6 +85,16 @@ class Panel:
             self.instruction.value = getattr(session.unwrapped, "instruction", "") or ""
             self.feedback.content = "Reset: a new episode."
 
+        with gui.add_folder("Readouts"):
+            self.status = gui.add_text("Status", initial_value="idle", disabled=True)
+            self.hits = gui.add_text("Hits", initial_value="0", disabled=True)
+            self.duck_height = gui.add_text("Duck height (cm)", initial_value="", disabled=True)
+            self.elapsed = gui.add_text("Elapsed time (s)", initial_value="0.0", disabled=True)
+            self.gap = gui.add_text("Execution gap (cm)", initial_value="", disabled=True)
+            self.latency = gui.add_text("Policy latency (ms)", initial_value="", disabled=True)
+            self.stream = gui.add_text("Stream / real time", initial_value="", disabled=True)
+        self.message = gui.add_markdown("")
+
         with gui.add_folder("Policy"):
             self.policy = gui.add_dropdown("Policy", options=("Expert",), initial_value="Expert")
 
@@ -132,15 +142,6 @@ class Panel:
             np.zeros((96, 96, 3), np.uint8), label="Robot camera", format="png"
         )
 
-        with gui.add_folder("Readouts"):
-            self.status = gui.add_text("Status", initial_value="idle", disabled=True)
-            self.hits = gui.add_text("Hits", initial_value="0", disabled=True)
-            self.duck_height = gui.add_text("Duck height (cm)", initial_value="", disabled=True)
-            self.elapsed = gui.add_text("Elapsed time (s)", initial_value="0.0", disabled=True)
-            self.gap = gui.add_text("Execution gap (cm)", initial_value="", disabled=True)
-            self.latency = gui.add_text("Policy latency (ms)", initial_value="", disabled=True)
-            self.stream = gui.add_text("Stream / real time", initial_value="", disabled=True)
-        self.message = gui.add_markdown("")
         self.task_changed()
 
     # ---- callbacks ----------------------------------------------------------------------
@@ -235,7 +236,10 @@ class Panel:
         self.latency.value = "" if r.latency_ms is None else f"{r.latency_ms:.0f}"
         rtf = "" if r.realtime_factor is None else f", {r.realtime_factor:.2f}x real time"
         self.stream.value = ("paused" if r.stream_hz <= 0 else f"{r.stream_hz:.1f} Hz") + rtf
-        self.pause.label = "Resume" if r.status == "paused" else "Pause"
+        paused = r.status == "paused"
+        if self.pause.label != ("Resume" if paused else "Pause"):
+            self.pause.label = "Resume" if paused else "Pause"
+            self.pause.icon = viser.Icon.PLAYER_PLAY if paused else viser.Icon.PLAYER_PAUSE
         self.message.content = r.message
 
     def update_camera(self, image: np.ndarray | None) -> None:

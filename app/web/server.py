@@ -149,7 +149,11 @@ class DemoApp:
         if workspace is not None:
             # The task happens in the arm's workspace box, low over the table.
             center = np.asarray(workspace, dtype=float).mean(axis=0) * np.array([1.0, 1.0, 0.5])
-            position = center + np.array([1.0, -1.25, 0.75])
+            position = center + np.array([0.6, -0.85, 0.5])
+            # Aim a little right of the task: the panel covers the right of the page.
+            forward = (center - position) / np.linalg.norm(center - position)
+            right = np.cross(forward, [0.0, 0.0, 1.0])
+            center = center + 0.12 * right / np.linalg.norm(right)
         else:
             center = np.array(env.model.stat.center, dtype=float)
             position = center + float(env.model.stat.extent) * np.array([0.9, -0.9, 0.6])

@@ -410,8 +410,10 @@ class Session:
     def _set_paused(self, paused: bool) -> None:
         if paused and self.status == "running":
             self.status = "paused"
+            self.message = "Paused: the world is frozen until Resume."
         elif not paused and self.status == "paused":
             self.status = "running"
+            self.message = f"{METHOD_LABELS.get(self.run.method, self.run.method)} is running."
 
     def _set_occluded(self, occluded: bool) -> None:
         env = self.unwrapped

@@ -42,8 +42,8 @@ class StreamRate:
         if self.paused:
             return False
         now = time.monotonic() if now is None else now
-        # A little early is fine: ticks jitter by a few milliseconds.
-        return now - self._last_sent >= 0.95 / self.hz
+        # A little early is fine: ticks jitter by tens of milliseconds on a busy machine.
+        return now - self._last_sent >= 0.8 / self.hz
 
     def sent(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
