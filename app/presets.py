@@ -29,6 +29,17 @@ VISION_WIDTH = 16
 
 DIFFUSION_METHODS = ("diffusion_policy", "diff_control")
 
+# The regression baselines converge in fewer steps than a diffusion model (they fit one mean
+# window rather than a denoising field over all noise levels).
+BASELINE_STEPS = {"duck": 2000, "drum": 2000}
+
+
+def train_preset(task: str, method: str) -> dict[str, Any]:
+    preset = dict(TRAIN[task])
+    if method not in DIFFUSION_METHODS and task in BASELINE_STEPS:
+        preset["steps"] = BASELINE_STEPS[task]
+    return preset
+
 
 def method_options(task: str, method: str) -> dict[str, Any]:
     if method in DIFFUSION_METHODS:

@@ -88,10 +88,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _train_config(args):
-    from app.presets import TRAIN
+    from app.presets import train_preset
     from policy.train import TrainConfig
 
-    preset = dict(TRAIN[args.task])
+    preset = train_preset(args.task, args.method)
     for key in ("steps", "batch_size", "lr"):
         if getattr(args, key) is not None:
             preset[key] = getattr(args, key)

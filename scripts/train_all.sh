@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Reproduce every shipped checkpoint on a CPU: collect the datasets, train all methods,
+# copy the results into assets/checkpoints/. Every step resumes when rerun.
+#
+#   scripts/train_all.sh [--data DIR] [--runs DIR] [--tasks "cosine drum duck"] [--methods "..."]
+#
+# Defaults: data/ and runs/ in the repository, all tasks and methods. One torch thread per
+# process (OMP_NUM_THREADS=1): on a two-core machine two such runs side by side are faster
+# than one run with two threads.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DATA=data
+RUNS=runs
+TASKS="cosine drum duck"
+METHODS="diff_control image_bc bcz_lstm modattn"
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --data) DATA=$2; shift 2 ;;
+    --runs) RUNS=$2; shift 2 ;;
+    --tasks) TASKS=$2; shift 2 ;;
+    --methods) METHODS=$2; shift 2 ;;
+    -h|--help) sed -n '2,10p' "$0"; exit 0 ;;
+    *) echo "train_all.sh: unknown option $1 (try --help)" >&2; exit 2 ;;
+  esac
+done
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+DC=${DIFFCONTROL:-diffcontrol}
+
+ship() {  # ship TASK METHOD RUN_DIR: the inference checkpoint, without the resume state
+  local dest="assets/checkpoints/$1/$2"
+  mkdir -p "$dest"
+  cp "$3/config.json" "$3/model.safetensors" "$3/train_log.jsonl" "$dest/"
+  echo "shipped $dest ($(du -sh "$dest" | cut -f1))"
+}
+
+for task in $TASKS; do
+  if [ "$task" = cosine ]; then
+    # diff_control trains the base Diffusion Policy first (stage 1, into .../base).
+    "$DC" train --task cosine --method diff_control --out "$RUNS/cosine/diff_control"
+    ship cosine diffusion_policy "$RUNS/cosine/diff_control/base"
+    ship cosine diff_control "$RUNS/cosine/diff_control"
+    continue
+  fi
+  "$DC" collect --task "$task" --out "$DATA/$task.zarr"
+  for method in $METHODS; do
+    "$DC" train --task "$task" --method "$method" --data "$DATA/$task.zarr" \
+      --out "$RUNS/$task/$method" --half
+    if [ "$method" = diff_control ]; then
+      ship "$task" diffusion_policy "$RUNS/$task/diff_control/base"
+    fi
+    ship "$task" "$method" "$RUNS/$task/$method"
+  done
+done
