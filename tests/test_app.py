@@ -190,18 +190,28 @@ def test_nearest_instruction_and_similarity_are_shown(duck):
 def test_occlude_camera_changes_the_camera_image(duck):
     panel, session = duck.panel, duck.session
     session.set_stream_hz(10)
-    wait_for(lambda: panel._image_key is not None, what="a camera frame")
-    before = panel.camera.image.copy()
+    session.sync()
+    before = session.obs["image"].copy()  # the policy's view now, (H, W, 3)
+
+    def shown() -> np.ndarray:  # the panel's image, back at the policy's resolution
+        image = panel.camera.image
+        step = image.shape[0] // before.shape[0]
+        return image[::step, ::step]
+
+    wait_for(lambda: np.array_equal(shown(), before), what="the panel to show the camera")
+
+    def blocked() -> float:  # share of pixels the occluder changed
+        return (np.abs(shown().astype(int) - before.astype(int)).sum(axis=2) > 30).mean()
+
     panel.occlude.value = True
     session.sync()
-    wait_for(lambda: not np.array_equal(panel.camera.image, before), what="the image to change")
     assert session.unwrapped.occluded
-    # The occluder blocks most of the view: the image is now mostly one flat colour.
-    diff = np.abs(panel.camera.image.astype(int) - before.astype(int)).sum(axis=2)
-    assert (diff > 30).mean() > 0.3
+    # The occluder blocks most of the view, in the image the page is sent.
+    wait_for(lambda: blocked() > 0.3, what="the occluder to show in the camera image")
     panel.occlude.value = False
     session.sync()
     assert not session.unwrapped.occluded
+    wait_for(lambda: blocked() < 0.05, what="the camera image to clear")
 
 
 def _drag(app, xyz) -> None:
