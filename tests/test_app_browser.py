@@ -149,8 +149,8 @@ def test_occlude_camera_changes_the_camera_image(app, page):
     from PIL import Image
 
     Image.fromarray(_camera_image(page)).save(ARTIFACTS / "camera-occluded.png")
-    row(page, "Occlude camera").locator("input").uncheck()
-    wait_for(lambda: not app.session.readouts().occluded, what="the occluder to go away")
+    app.panel.occlude.value = False  # from Python: a click costs seconds under SwiftShader
+    app.session.sync()
 
 
 def _project(client, canvas_box, point: np.ndarray) -> tuple[float, float]:
