@@ -1,0 +1,202 @@
+"""The evaluation commands end to end on tiny, untrained checkpoints of the real classes.
+
+`diffcontrol eval` on duck and drum (two trials, --json), its refusal of an unrelated
+instruction, and `python -m app.reproduce --quick` writing the table, results.json and the
+figures, with finished pieces cached so that a rerun does not redo them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+CLI = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main(sys.argv[1:]))"]
+METRIC_KEYS = ("success_rate", "duration_mean", "duration_se", "execution_gap_mean",
+               "execution_gap_se")  # fmt: skip
+# 32-pixel frames: the camera render is most of a rollout's time on a CPU.
+IMAGE_SIZE = 32
+
+
+def make_tiny_checkpoint(assets: Path, task: str, method: str, seed: int = 0) -> Path:
+    """An untrained, very small policy saved where app.checkpoints looks for it."""
+    import torch
+
+    from policy.checkpoint import save_checkpoint
+    from policy.config import PolicyConfig
+    from policy.registry import build_policy
+
+    torch.manual_seed(seed)
+    options = {
+        "diffusion_policy": {"unet": {"down_dims": [16, 32], "step_embed_dim": 16},
+                             "num_train_timesteps": 20, "inference_steps": 3},
+        "diff_control": {"unet": {"down_dims": [16, 32], "step_embed_dim": 16},
+                         "num_train_timesteps": 20, "inference_steps": 3},
+        "image_bc": {"image_dim": 32, "film_dim": 16, "hidden_dim": 64},
+    }[method]  # fmt: skip
+    config = PolicyConfig(
+        method=method,
+        task=task,
+        action_dim=7,
+        window=16,
+        execution_horizon=8,
+        state_dim=7,
+        image_size=IMAGE_SIZE,
+        lang_dim=384,
+        vision_width=8,
+        method_options=options,
+    )
+    policy = build_policy(config)
+    # Actions near the arm's start pose, so that rollouts stay inside the workspace.
+    rng = np.random.default_rng(seed)
+    values = np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]) + 0.05 * rng.normal(size=(64, 7))
+    policy.fit_normalizers(values, values)
+    return save_checkpoint(assets / "checkpoints" / task / method, policy, training_steps=1)
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("assets")
+    # Duck: one method (a duck rollout runs the full 15 s); drum: the two diffusion methods,
+    # whose sampling the drum figure compares. The other methods stay "not trained".
+    for seed, (task, method) in enumerate(
+        (("duck", "diff_control"), ("drum", "diffusion_policy"), ("drum", "diff_control"))
+    ):
+        make_tiny_checkpoint(root, task, method, seed=seed)
+    return root
+
+
+def _env(assets: Path) -> dict[str, str]:
+    return {**os.environ, "DIFFCONTROL_ASSETS": str(assets), "OMP_NUM_THREADS": "1"}
+
+
+def test_two_trial_eval_of_each_task_prints_its_metrics_as_json(assets):
+    # Both tasks at once: two processes for the two cores.
+    procs = {
+        task: subprocess.Popen(
+            [
+                *CLI,
+                "eval",
+                "--task",
+                task,
+                "--method",
+                "diff_control",
+                "--trials",
+                "2",
+                "--json",
+                "--checkpoint",
+                str(assets / "checkpoints" / task / "diff_control"),
+            ],
+            cwd=REPO,
+            env=_env(assets),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for task in ("duck", "drum")
+    }
+    for task, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr[-2000:]
+        result = json.loads(stdout.strip().splitlines()[-1])
+        assert result["task"] == task and result["method"] == "diff_control"
+        metrics = result["metrics"]
+        for key in METRIC_KEYS:
+            assert np.isfinite(metrics[key]), (key, metrics)
+        assert metrics["trials"] == 2 and metrics["seeds"] == [10_000, 10_001]
+        assert 0.0 <= metrics["success_rate"] <= 1.0
+        # Every episode lasts at least one window's executed actions and at most the limit.
+        assert 0.8 - 1e-6 <= metrics["duration_mean"] <= {"duck": 15.0, "drum": 12.0}[task] + 1e-6
+        assert metrics["execution_gap_mean"] >= 0.0
+
+
+def test_unrelated_instruction_is_refused_with_one_line(assets):
+    res = subprocess.run(
+        [*CLI, "eval", "--task", "drum", "--method", "diff_control", "--trials", "1",
+         "--instruction", "what is the weather", "--checkpoint",
+         str(assets / "checkpoints" / "drum" / "diff_control")],
+        cwd=REPO, env=_env(assets), capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 2, res.stderr[-2000:]
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert "does not sound like this task" in lines[0]
+
+
+def test_help_lists_the_options():
+    res = subprocess.run(
+        [sys.executable, "-m", "app.reproduce", "--help"],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert res.returncode == 0
+    for option in ("--trials", "--occlusion-trials", "--methods", "--tasks", "--out",
+                   "--quick", "--fresh"):  # fmt: skip
+        assert option in res.stdout
+
+
+def test_unknown_method_is_one_line_exit_2(assets, tmp_path):
+    res = subprocess.run(
+        [sys.executable, "-m", "app.reproduce", "--methods", "gpt", "--out", str(tmp_path)],
+        cwd=REPO, env=_env(assets), capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "reproduce: error: Unknown method(s) gpt; expected image_bc, modattn, bcz_lstm, "
+        "diffusion_policy, diff_control."
+    ]
+
+
+def test_quick_reproduction_writes_table_json_and_figures_and_caches(assets, tmp_path, monkeypatch):
+    from app import reproduce
+
+    monkeypatch.setenv("DIFFCONTROL_ASSETS", str(assets))
+    out = tmp_path / "results"
+    argv = ["--quick", "--trials", "1", "--occlusion-trials", "1", "--samples", "3",
+            "--out", str(out), "--no-progress"]  # fmt: skip
+    assert reproduce.main(argv) == 0
+
+    results = json.loads((out / "results.json").read_text())
+    assert results["machine"]["cpu_count"] == os.cpu_count()
+    assert "--quick" in results["command"] and results["date"]
+    rows = results["results"]
+    assert set(rows) == {"diff_control", "diffusion_policy"}
+    assert rows["diff_control"]["duck"]["trials"] == 1
+    assert rows["diff_control"]["duck_occluded"]["occluded_from_step"] is not None
+    assert rows["diffusion_policy"]["drum"]["seeds"] == [10_000]
+    assert results["not_trained"]["duck"].keys() == {
+        "image_bc", "modattn", "bcz_lstm", "diffusion_policy"
+    }  # fmt: skip
+    # Fig. 8's data: 3 windows of W = 16 steps per moment, the strike fraction a fraction.
+    for method in ("diffusion_policy", "diff_control"):
+        for moment in ("before", "after"):
+            data = results["drum_sampling"][method][moment]
+            assert np.asarray(data["samples_z_cm"]).shape == (3, 16)
+            assert 0.0 <= data["strike_fraction"] <= 1.0
+    after = results["drum_sampling"]["diff_control"]["after"]
+    # The expert rests after its third strike: its own window stays above the threshold.
+    assert min(after["expert_z_cm"]) > after["strike_below_cm"]
+    assert min(results["drum_sampling"]["diff_control"]["before"]["expert_z_cm"]) < 0.5
+
+    table = (out / "table.md").read_text()
+    assert table.count("not trained") >= 4 and "Diff-Control" in table and "84%" in table
+    names = {p.name for p in out.glob("*.png")}
+    assert names == {"success.png", "execution_gap.png", "drum_sampling.png", "occlusion.png"}
+    for name in names:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # 3 evaluations, 1 occluded evaluation and 2 sampling runs.
+    assert len(list((out / "cache").glob("*.json"))) == 6
+
+    # A rerun reuses every finished piece: the cached metrics come back unchanged.
+    assert reproduce.main(argv) == 0
+    again = json.loads((out / "results.json").read_text())
+    assert again["results"]["diff_control"]["duck"]["from_cache"] is True
+    assert (
+        again["results"]["diff_control"]["duck"]["success_rate"]
+        == rows["diff_control"]["duck"]["success_rate"]
+    )
