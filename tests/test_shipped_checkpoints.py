@@ -31,7 +31,7 @@ PARAMS = [pytest.param(p, id=f"{p.parent.name}-{p.name}") for p in SHIPPED] or [
 
 @pytest.fixture(scope="module")
 def observations():
-    """task -> (policy observation at reset(seed=0), image size) per task and image size."""
+    """(task, image size) -> the policy observation at reset(seed=0) (the toy: y = 1)."""
     import scenes
     from app.observation import policy_obs
     from policy.language import get_text_encoder
@@ -39,6 +39,8 @@ def observations():
     cache: dict[tuple[str, int], dict] = {}
 
     def get(task: str, image_size: int) -> dict:
+        if task == "cosine":
+            return {"state": np.ones(1, dtype=np.float32)}
         if (task, image_size) not in cache:
             env = scenes.make(task, image_size=image_size)
             try:
@@ -52,21 +54,32 @@ def observations():
     return get
 
 
+def _task_shape(task: str) -> tuple[int, int, int]:
+    """(W, h, A) the task defines."""
+    if task == "cosine":
+        from scenes.cosine import CosineConfig
+
+        return CosineConfig.window, CosineConfig.execution_horizon, 1
+    from scenes import task_config
+
+    tc = task_config(task)
+    return tc.window, tc.execution_horizon, 7
+
+
 @pytest.mark.parametrize("path", PARAMS)
 def test_shipped_checkpoint_loads_and_produces_a_valid_window(path: Path, observations):
     from app.checkpoints import load_executor
-    from scenes import task_config
 
     task, method = path.parent.name, path.name
     executor = load_executor(task, method, checkpoint=path, seed=0)
     cfg = executor.config
     assert (cfg.method, cfg.task) == (method, task)
-    tc = task_config(task)
-    assert (cfg.window, cfg.execution_horizon) == (tc.window, tc.execution_horizon)
+    window_size, horizon, action_dim = _task_shape(task)
+    assert (cfg.window, cfg.execution_horizon, cfg.action_dim) == (window_size, horizon, action_dim)
 
     obs = observations(task, cfg.image_size or 96)
     window = executor.plan(obs)
-    assert window.shape == (tc.window, cfg.action_dim) == (tc.window, 7)
+    assert window.shape == (window_size, action_dim)
     assert np.isfinite(window).all()
     # Every method clips to the normaliser's range before un-normalising; fp16 weights and
     # statistics round-trip within a hair of it.
