@@ -292,15 +292,27 @@ def test_policy_run_draws_samples_compare_and_previous_window(duck):
     click(panel.run)
     assert panel.status.value == "running", panel.feedback.content
     wait_for(
-        lambda: session.last_plan is not None and session.last_plan.prev_window is not None,
+        lambda: (
+            session.last_plan is not None
+            and session.last_plan.prev_window is not None
+            and session.last_plan.compare_samples is not None
+            and len(session.last_plan.samples) == 4
+        ),
         timeout=60,
         what="a second replan",
     )
     plan = session.last_plan
     assert plan.samples.shape == (4, 16, 7) and plan.compare_samples.shape == (4, 16, 7)
     assert plan.compare_method == "diffusion_policy"
-    sets = duck.overlay.visible_sets
-    assert sets["samples"] == 4 * 15 and sets["compare"] == 4 * 15 and sets["previous"] == 15
+    sets = duck.overlay.visible_sets  # line segments drawn: W - 1 per window
+    wait_for(
+        lambda: (
+            sets.get("samples") == 4 * 15
+            and sets.get("compare") == 4 * 15
+            and sets.get("previous") == 15
+        ),
+        what="4 + 4 sampled windows and the previous window in the scene",
+    )
     assert "orange: Diffusion Policy" in panel.legend.content
     wait_for(
         lambda: panel.gap.value != "" and panel.latency.value != "", what="gap and latency readouts"

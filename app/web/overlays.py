@@ -13,15 +13,16 @@ import viser
 
 #: RGB per method, and the name of the colour the panel's legend uses.
 METHOD_COLORS: dict[str, tuple[tuple[int, int, int], str]] = {
-    "diff_control": ((30, 110, 255), "blue"),
-    "diffusion_policy": ((255, 130, 0), "orange"),
-    "image_bc": ((40, 170, 60), "green"),
-    "modattn": ((150, 60, 200), "purple"),
-    "bcz_lstm": ((0, 170, 170), "teal"),
+    # Lines are drawn unlit and come out lighter than these values: keep them saturated.
+    "diff_control": ((0, 50, 220), "blue"),
+    "diffusion_policy": ((235, 75, 0), "orange"),
+    "image_bc": ((0, 140, 40), "green"),
+    "modattn": ((120, 20, 170), "purple"),
+    "bcz_lstm": ((0, 130, 130), "teal"),
     "expert": ((90, 90, 90), "grey"),
 }
 EXECUTED_COLOR = ((20, 20, 20), "black")
-PREVIOUS_COLOR = ((230, 30, 140), "pink")
+PREVIOUS_COLOR = ((220, 0, 120), "pink")
 
 
 def method_color(method: str) -> tuple[int, int, int]:

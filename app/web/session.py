@@ -16,7 +16,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -150,6 +150,12 @@ class Session:
         self._thread: threading.Thread | None = None
         self._duck_target: np.ndarray | None = None
         self._dirty = True
+        # One worker draws the overlays' extra samples, off the control loop.
+        self._overlay_pool = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="diffcontrol-overlay"
+        )
+        self._overlay_busy = False
+        self._overlay_executors: dict[tuple, Any] = {}
 
         self.task = task
         self.env = None
@@ -182,6 +188,7 @@ class Session:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
+        self._overlay_pool.shutdown(wait=False, cancel_futures=True)
 
     def submit(self, fn: Callable, *args) -> Future:
         """Run `fn(*args)` on the simulation thread; the future has its result or error."""
@@ -466,39 +473,79 @@ class Session:
             self._fail(why)
 
     def _replan(self, run: _Run) -> None:
+        """Plan the next window (blocking: its actions run next) and start the overlay job.
+
+        Only the executed window is sampled here; the other N - 1 windows and the Compare
+        policy's N are sampled on the overlay thread from the same observation, so drawing
+        more samples never slows the control loop."""
         executor = run.executor
         executor.denoising_steps = self.steps_for(executor)
         obs = self._policy_obs(self.obs, run.embedding)
         prev = None if executor.prev_window is None else np.array(executor.prev_window)
-        actions = executor.act(obs, num_samples=max(1, int(self.num_samples)))
+        actions = executor.act(obs, num_samples=1)
         run.pending = [np.asarray(a) for a in actions]
         self.latency_ms = float(executor.last_latency_ms)
-        window = executor.last_window
+        window = np.array(executor.last_window)
         h = executor.execution_horizon
-        if prev is not None and window is not None and prev.shape[0] > h:
+        if prev is not None and prev.shape[0] > h:
             # Where the new window starts vs. where the previous one said to be now.
             self.execution_gap_cm = float(np.linalg.norm(window[0, :3] - prev[h, :3]) * 100.0)
-        plan = Plan(
-            method=run.method,
-            samples=np.array(executor.last_samples),
-            prev_window=prev,
-            step=self.steps,
-        )
-        if self.compare:
-            other = compare_partner(run.method)
-            if self.policies.available(self.task).get(other) is None:
-                try:
-                    other_exec = self.policies.executor(self.task, other)
-                    other_exec.denoising_steps = self.steps_for(other_exec)
-                    plan.compare_method = other
-                    plan.compare_samples = other_exec.sample(
-                        obs, max(1, int(self.num_samples)), prev_window=prev
-                    )
-                except Exception as exc:
-                    self.message = f"Compare: {METHOD_LABELS[other]} failed ({exc})."
+        plan = Plan(method=run.method, samples=window[None], prev_window=prev, step=self.steps)
         self.last_plan = plan
         if self.view is not None:
             self.view.plan(self, plan)
+        n = max(1, int(self.num_samples))
+        other = compare_partner(run.method) if self.compare else None
+        if other is not None and self.policies.available(self.task).get(other) is not None:
+            other = None
+        if (n > 1 or other is not None) and not self._overlay_busy:
+            self._overlay_busy = True
+            self._overlay_pool.submit(self._sample_overlay, run, plan, obs, prev, n, other)
+
+    def _sample_overlay(
+        self, run: _Run, plan: Plan, obs: dict, prev, n: int, other: str | None
+    ) -> None:
+        """On the overlay thread: the rest of the running policy's samples and Compare's."""
+        try:
+            more = None
+            if n > 1:
+                more = self._overlay_executor(run.method, run.executor).sample(
+                    obs, n - 1, prev_window=prev
+                )
+            compare = None
+            if other is not None:
+                try:
+                    source = self.policies.executor(self.task, other)
+                    compare = self._overlay_executor(other, source).sample(obs, n, prev_window=prev)
+                except Exception as exc:
+                    self.message = f"Compare: {METHOD_LABELS[other]} failed ({exc})."
+            with self.lock:
+                if self.run is not run or self.last_plan is not plan:
+                    return  # a newer plan or another run: these samples are stale
+                if more is not None:
+                    plan.samples = np.concatenate([plan.samples, more], axis=0)
+                if compare is not None:
+                    plan.compare_method, plan.compare_samples = other, compare
+                if self.view is not None:
+                    self.view.plan(self, plan)
+        except Exception:
+            traceback.print_exc()
+        finally:
+            self._overlay_busy = False
+
+    def _overlay_executor(self, method: str, source):
+        """A second executor around the same policy weights, for the overlay thread: its own
+        random generator and no state, so it never disturbs the executor that drives the arm.
+        `sample(obs, N, prev_window=None)` on it means "no history", as at an episode start."""
+        from policy.runner import WindowExecutor
+
+        key = (self.task, method, id(source.policy))
+        executor = self._overlay_executors.get(key)
+        if executor is None:
+            executor = WindowExecutor(source.policy, device=source.device)
+            self._overlay_executors[key] = executor
+        executor.denoising_steps = self.steps_for(source)
+        return executor
 
     def steps_for(self, executor) -> int | None:
         """The `Denoising steps` setting, within what the executor's policy was trained with
