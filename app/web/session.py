@@ -10,7 +10,6 @@ simulation never falls behind real time to feed a slow browser.
 
 from __future__ import annotations
 
-import math
 import queue
 import threading
 import time
@@ -574,7 +573,3 @@ def _close(env) -> None:
         env.close()
     except Exception:
         traceback.print_exc()
-
-
-def finite_or_none(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else x
