@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 
@@ -54,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
         )
     except OSError as exc:
         raise CliError(f"could not start the server on {args.host}:{args.port}: {exc}") from exc
+    # `kill` (SIGTERM) shuts down as cleanly as Ctrl-C.
+    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     host = "localhost" if app.host in ("127.0.0.1", "localhost") else app.host
     print(
         f"diffcontrol demo: open http://{host}:{app.port} in a browser (Ctrl-C to stop)", flush=True
@@ -66,3 +69,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         app.stop()
     return 0
+
+
+def _raise_keyboard_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
