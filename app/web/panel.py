@@ -158,7 +158,13 @@ class Panel:
         if task == "cosine":
             self.feedback.content = "The cosine toy has no instruction: move the **Phase** slider."
             return False
-        check = check_instruction(self.instruction.value, self._instructions(task), self.encoder())
+        try:
+            check = check_instruction(
+                self.instruction.value, self._instructions(task), self.encoder()
+            )
+        except Exception as exc:  # the encoder could not load: say so, keep the server up
+            self.feedback.content = f"The instruction could not be embedded: {exc}"
+            return False
         self.feedback.content = check.message
         if not check.ok:
             return False

@@ -43,10 +43,23 @@ class PolicyBook:
         self._availability = availability
         self._executors: dict[tuple[str, str], Any] = {}
         self._errors: dict[tuple[str, str], str] = {}
-        self._lock = threading.Lock()
+        self._available: dict[str, dict[str, str | None]] = {}
+        self._lock = threading.RLock()
 
-    def available(self, task: str) -> dict[str, str | None]:
-        """{method: None if it can run, else why not}, every method of `METHOD_LABELS`."""
+    def available(self, task: str, refresh: bool = False) -> dict[str, str | None]:
+        """{method: None if it can run, else why not}, every method of `METHOD_LABELS`.
+
+        The checkpoint folders are read once per task (again with `refresh`)."""
+        with self._lock:
+            if refresh or task not in self._available:
+                self._available[task] = self._list(task)
+            out = dict(self._available[task])
+            for (t, method), why in self._errors.items():
+                if t == task:
+                    out[method] = why
+            return out
+
+    def _list(self, task: str) -> dict[str, str | None]:
         out: dict[str, str | None] = {}
         try:
             found = dict(self._availability_fn()(task))
@@ -58,8 +71,6 @@ class PolicyBook:
         for method in METHOD_LABELS:
             if method == "expert":
                 out[method] = None if task in ("duck", "drum") else "the toy has no expert"
-            elif (task, method) in self._errors:
-                out[method] = self._errors[(task, method)]
             else:
                 out[method] = found.get(method, default_reason)
         return out

@@ -360,7 +360,7 @@ class Session:
         self.run = None
         self.last_plan = None
         self.obs, self.info = None, {}
-        available = self.policies.available(task)
+        available = self.policies.available(task, refresh=True)
         if available.get(self.method) is not None:
             self.method = next((m for m, why in available.items() if why is None), "expert")
         if task != "cosine":
