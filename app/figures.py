@@ -127,8 +127,8 @@ def sampling_figure(
         axes[0][0].legend(fontsize=7, frameon=False, loc="upper right")
     n = len(sampling[methods[0]][moments[0]]["samples_z_cm"]) if methods else 0
     fig.suptitle(
-        f"Drum at the hover pose: {n} sampled windows per method, dashed: the expert's own "
-        "window (red dotted: strike threshold)",
+        f"Drum at the hover pose: {n} sampled windows per method\n"
+        "dashed: the expert's own window; red dotted: strike threshold",
         fontsize=10,
     )
     return _save(fig, path)

@@ -514,9 +514,14 @@ def render_table(results: dict) -> str:
     notes = [
         "",
         f"Ours: simulated UR5e, {s['trials']} trials per task and method (episode seeds "
-        f"{10_000 + s['seed']} onwards; success rate with the trial count in brackets), "
-        f"{s['occlusion_trials']} duck trials with the camera blocked from control step "
-        f"{s['occluded_from_step']} on. Paper: real robot, 25 trials (Table II, Fig. 7). "
+        f"{10_000 + s['seed']} onwards; success rate with the trial count in brackets)"
+        + (
+            f", {s['occlusion_trials']} duck trials with the camera blocked from control step "
+            f"{s['occluded_from_step']} on"
+            if "duck" in tasks
+            else ""
+        )
+        + ". Paper: real robot, 25 trials (Table II, Fig. 7). "
         "Durations are simulated seconds over all trials (failures included), mean ± se; "
         "execution gaps are over every replan, mean ± se.",
         "",
