@@ -91,43 +91,45 @@ def figure(executors: dict, path: Path, samples: int) -> None:
 
     colours = {"diffusion_policy": "tab:orange", "diff_control": "tab:blue"}
     names = {"diffusion_policy": "Diffusion Policy", "diff_control": "Diff-Control"}
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-    ax = axes[0]
+    methods = list(executors)
+    fig, axes = plt.subplots(1, len(methods) + 1, figsize=(5 * (len(methods) + 1), 3.8))
     steps = np.arange(-30, 40)
-    ax.plot(
-        steps,
-        cosine.curve(PHASE + cosine.PHASE_STEP * steps),
-        color="0.6",
-        lw=6,
-        alpha=0.35,
-        label="true curve",
-    )
     history = cosine.previous_window(PHASE)
-    ax.plot(
-        np.arange(len(history)) - cosine.CosineConfig().execution_horizon + 1,
-        history[:, 0],
-        color="k",
-        lw=1.5,
-        ls="--",
-        label="previous window (Diff-Control's condition)",
-    )
-    for method, ex in executors.items():
-        windows = sample_at(ex, PHASE, samples)
+    h = cosine.CosineConfig().execution_horizon
+    for ax, method in zip(axes, methods, strict=False):
+        ax.plot(
+            steps,
+            cosine.curve(PHASE + cosine.PHASE_STEP * steps),
+            color="0.6",
+            lw=6,
+            alpha=0.35,
+            label="true curve",
+        )
+        if executors[method].policy.uses_history:
+            ax.plot(
+                np.arange(len(history)) - h + 1,
+                history[:, 0],
+                color="k",
+                lw=1.5,
+                ls="--",
+                label="previous window (its condition)",
+            )
+        windows = sample_at(executors[method], PHASE, samples)
         for i, w in enumerate(windows):
             ax.plot(
                 np.arange(1, len(w) + 1),
                 w[:, 0],
                 color=colours.get(method, "tab:green"),
                 lw=1,
-                alpha=0.6,
-                label=f"{names.get(method, method)} samples" if i == 0 else None,
+                alpha=0.7,
+                label=f"{len(windows)} sampled windows" if i == 0 else None,
             )
-    ax.plot([0], [cosine.curve(PHASE)], "ko", ms=7, label="observation y_t")
-    ax.set_xlabel("step relative to the observation")
-    ax.set_ylabel("y")
-    ax.set_title("Windows sampled from one observation")
-    ax.legend(fontsize=7, loc="lower left")
-    ax = axes[1]
+        ax.plot([0], [cosine.curve(PHASE)], "ko", ms=7, label="observation y_t")
+        ax.set_xlabel("step relative to the observation")
+        ax.set_ylabel("y")
+        ax.set_title(f"{names.get(method, method)}: windows from one observation")
+        ax.legend(fontsize=7, loc="lower left")
+    ax = axes[-1]
     phase0 = 0.3
     for method, ex in executors.items():
         traj, truth = rollout(ex, phase0, periods=3, seed=1)

@@ -47,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
     from policy.train import resolve_device
 
     resolve_device(args.device)
+    if args.instruction is not None:
+        _check_instruction(args.task, args.instruction)  # before loading anything heavy
     executor = load_executor(
         args.task, args.method, device=args.device, checkpoint=args.checkpoint, seed=args.seed
     )
@@ -56,12 +58,8 @@ def run(args: argparse.Namespace) -> int:
 
         metrics = evaluate(executor, num_samples=args.samples, seed=args.seed)
     else:
-        try:
-            from app.rollout import evaluate_task
-        except ModuleNotFoundError as exc:
-            raise CliError(
-                f"closed-loop evaluation of {args.task!r} is not built yet ({exc.name})."
-            ) from exc
+        from app.rollout import evaluate_task
+
         metrics = evaluate_task(
             executor,
             args.task,
