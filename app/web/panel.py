@@ -19,6 +19,9 @@ from app.web.policies import LABEL_METHODS, METHOD_LABELS, compare_partner
 from app.web.session import LABEL_TASKS, TASK_LABELS, Readouts, Session
 
 _UNAVAILABLE = " (unavailable)"
+#: Camera presets: the whole scene, or the task from the side, where the windows' up and
+#: down (the drum's strike or lift) are easiest to tell apart.
+VIEWS = ("Overview", "Close-up (side)")
 
 
 def _trained_instructions(task: str) -> tuple[str, ...]:
@@ -84,6 +87,9 @@ class Panel:
             session.request_reset().result(30)
             self.instruction.value = getattr(session.unwrapped, "instruction", "") or ""
             self.feedback.content = "Reset: a new episode."
+
+        # Where every tab's camera looks; the server wires it (it knows the scene).
+        self.view = gui.add_dropdown("View", options=VIEWS, initial_value=VIEWS[0])
 
         with gui.add_folder("Readouts"):
             self.status = gui.add_text("Status", initial_value="idle", disabled=True)
@@ -213,6 +219,7 @@ class Panel:
         )
         robot = task != "cosine"
         for handle in (
+            self.view,
             self.instruction,
             self.run,
             self.pause,

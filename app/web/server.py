@@ -17,7 +17,7 @@ import viser
 from app.web.cosine_view import CosineView
 from app.web.mjviser import MjScene
 from app.web.overlays import PlanOverlay
-from app.web.panel import Panel
+from app.web.panel import VIEWS, Panel
 from app.web.policies import PolicyBook
 from app.web.session import Plan, Session
 
@@ -69,6 +69,7 @@ class DemoApp:
         self._dragging = False
         self._last_path_len = -1
         self.panel = Panel(self.server, self.session, encoder=encoder)
+        self.panel.view.on_update(lambda event: self.session.submit(self._apply_view))
         self.cosine = CosineView(self.server, self.session)
         if encoder is None:
             # Load the sentence encoder while the page opens, not at the first Run.
@@ -113,6 +114,7 @@ class DemoApp:
         elif env is not None:
             self.scene = MjScene(self.server, env.model)
             self._set_camera(env)
+            self.panel.view.value = VIEWS[0]
             if hasattr(env, "move_duck"):
                 self._add_duck_gizmo(session)
         self._last_path_len = -1
@@ -144,6 +146,21 @@ class DemoApp:
         )
 
     # ---- scene helpers ------------------------------------------------------------------
+    def _apply_view(self) -> None:
+        """Point every tab's camera as the `View` dropdown says (on the simulation thread)."""
+        env = self.session.unwrapped
+        if env is None:
+            return
+        if self.panel.view.value == VIEWS[0]:
+            self._set_camera(env)
+            return
+        target = np.asarray(self.session.info.get("target_pos", env.model.stat.center), dtype=float)
+        look_at = target + np.array([0.0, 0.0, 0.1])
+        position = look_at + np.array([0.15, -0.55, 0.12])
+        for client in self.server.get_clients().values():
+            client.camera.position = position
+            client.camera.look_at = look_at
+
     def _set_camera(self, env) -> None:
         workspace = getattr(env, "workspace", None)
         if workspace is not None:
