@@ -436,3 +436,28 @@ def test_stream_rate_drops_under_load_and_recovers():
     assert rate.hz < 10.0
     rate.set_max(0)
     assert rate.paused and not rate.due()
+
+
+def test_cosine_view_with_the_shipped_checkpoints_shows_figure_2():
+    from app.checkpoints import available_methods
+
+    available = available_methods("cosine")
+    if available["diff_control"] or available["diffusion_policy"]:
+        pytest.skip(f"the cosine checkpoints are not shipped: {available}")
+    app = DemoApp(task="cosine", port=0, stream_hz=0)
+    try:
+        app.panel.samples.value = 32
+        right = {"diffusion_policy": 0, "diff_control": 0}
+        phases = (1.3, 2.0, 4.0, 5.2)  # away from the turning points, both branches
+        for phase in phases:
+            app.cosine.phase.value = phase  # moving the point redraws the samples
+            assert len(app.cosine.last_directions["diff_control"]) == 32
+            truth = app.cosine.cosine.true_direction(phase)
+            for method in right:
+                right[method] += int((app.cosine.last_directions[method] == truth).sum())
+        total = 32 * len(phases)
+        # Diff-Control follows the curve; Diffusion Policy's windows go both ways.
+        assert right["diff_control"] / total > 0.9, right
+        assert right["diffusion_policy"] / total < 0.8, right
+    finally:
+        app.stop()
