@@ -91,7 +91,7 @@ class CosineView:
                 )
             )
         # Centred a little right of the curves: the panel covers the right of the page.
-        eye, target = (2.05, -3.1, 0.75), (2.05, 0.0, 0.75)
+        eye, target = (2.0, -2.7, 0.72), (2.0, 0.0, 0.72)
         server.initial_camera.position = eye
         server.initial_camera.look_at = target
         for client in server.get_clients().values():

@@ -91,7 +91,8 @@ class Panel:
         # Where every tab's camera looks; the server wires it (it knows the scene).
         self.view = gui.add_dropdown("View", options=VIEWS, initial_value=VIEWS[0])
 
-        with gui.add_folder("Readouts"):
+        self.readouts = gui.add_folder("Readouts")
+        with self.readouts:
             self.status = gui.add_text("Status", initial_value="idle", disabled=True)
             self.hits = gui.add_text("Hits", initial_value="0", disabled=True)
             self.duck_height = gui.add_text("Duck height (cm)", initial_value="", disabled=True)
@@ -219,6 +220,7 @@ class Panel:
         )
         robot = task != "cosine"
         for handle in (
+            self.readouts,
             self.view,
             self.instruction,
             self.run,
