@@ -62,7 +62,9 @@ def run_episode(
         actions = executor.act(policy_obs(obs, lang))
         if tail is not None:
             gaps.append(float(np.linalg.norm(actions[0, :3] - tail[:3]) * 100.0))
-        for action in actions:
+        for k, action in enumerate(actions):
+            # Only the frame after the window's last action is read (by the next replan).
+            env.unwrapped.render_every_step = k == len(actions) - 1
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
             if occlude_from is not None and steps == occlude_from:
@@ -71,6 +73,7 @@ def run_episode(
                 done = True
                 break
         tail = actions[-1]
+    env.unwrapped.render_every_step = True
     progress = {k: info[k] for k in ("hits", "duck_height") if k in info}
     return EpisodeResult(
         seed=seed,

@@ -83,6 +83,11 @@ class ArmTaskEnv(gymnasium.Env):
         self.occluder_mocap = self.model.body_mocapid[self.model.body("occluder").id]
         self.occluded = False
         self._camera = Camera(self.model, CAMERA_NAME, self.image_size) if camera else None
+        # A closed-loop policy reads the camera only when it replans (every h steps); setting
+        # this False for the steps in between skips rendering them, and the observation then
+        # carries the last rendered frame. Rendering is most of the cost of a step.
+        self.render_every_step = True
+        self._last_image: np.ndarray | None = None
 
         low = np.concatenate([self.workspace[0], [-MAX_TILT, -MAX_TILT, -np.pi, 0.0]])
         high = np.concatenate([self.workspace[1], [MAX_TILT, MAX_TILT, np.pi, 1.0]])
@@ -144,6 +149,7 @@ class ArmTaskEnv(gymnasium.Env):
         self.steps = 0
         self._apply_occluder()
         mujoco.mj_forward(model, data)
+        self._last_image = None  # a new episode always starts from a fresh frame
         self._last_target = self.ee_pose()
         _, _, _, task_info = self._evaluate()
         return self._observation(), self._info(task_info, failure="")
@@ -251,7 +257,9 @@ class ArmTaskEnv(gymnasium.Env):
     def _image(self) -> np.ndarray:
         if self._camera is None:
             return np.zeros((self.image_size, self.image_size, 3), np.uint8)
-        return self._camera.render(self.data)
+        if self.render_every_step or self._last_image is None:
+            self._last_image = self._camera.render(self.data)
+        return self._last_image
 
     def _observation(self) -> dict[str, np.ndarray]:
         return {"image": self._image(), "ee_pose": self.ee_pose()}

@@ -159,3 +159,26 @@ def test_task_config_windows_and_instructions():
         assert cfg.window % 4 == 0 and 0 < cfg.execution_horizon <= cfg.window
         assert len(set(cfg.instructions)) >= 8
         assert cfg.control_hz == 10 and cfg.substeps == 50
+
+
+def test_skipping_frames_between_replans_keeps_the_last_frame_and_reset_renders_anew():
+    import numpy as np
+
+    import scenes
+
+    env = scenes.make("drum", image_size=32)
+    obs, info = env.reset(seed=3)
+    policy = scenes.expert(env)
+    env.unwrapped.render_every_step = False
+    frames = []
+    for _ in range(25):
+        obs, *_, info = env.step(policy(obs, info))
+        frames.append(obs["image"])
+    assert all(np.array_equal(f, frames[0]) for f in frames)  # nothing was rendered
+    env.unwrapped.render_every_step = True
+    obs, *_ = env.step(policy(obs, info))
+    assert not np.array_equal(obs["image"], frames[0])  # the arm moved since the last frame
+    env.unwrapped.render_every_step = False
+    first, _ = env.reset(seed=4)
+    fresh = scenes.make("drum", image_size=32).reset(seed=4)[0]
+    assert np.array_equal(first["image"], fresh["image"])
