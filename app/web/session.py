@@ -187,7 +187,8 @@ class Session:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
-        self._overlay_pool.shutdown(wait=False, cancel_futures=True)
+        # A running overlay job draws into the server: let it finish before the server stops.
+        self._overlay_pool.shutdown(wait=True, cancel_futures=True)
 
     def submit(self, fn: Callable, *args) -> Future:
         """Run `fn(*args)` on the simulation thread; the future has its result or error."""
