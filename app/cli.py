@@ -76,4 +76,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Under `python -m app.cli` (e.g. torchrun) this file is `__main__`; run the imported
+    # module so that the CliError the subcommands raise is the class caught above.
+    from app.cli import main as _main
+
+    sys.exit(_main())
