@@ -74,7 +74,11 @@ def run_episode(
                 break
         tail = actions[-1]
     env.unwrapped.render_every_step = True
-    progress = {k: info[k] for k in ("hits", "duck_height") if k in info}
+    progress = {}
+    if "hits" in info:
+        progress["hits"] = int(info["hits"])
+    if "duck_height" in info:
+        progress["duck_height"] = round(float(info["duck_height"]), 4)
     return EpisodeResult(
         seed=seed,
         success=bool(info["success"]),
@@ -105,6 +109,9 @@ def summarize(results: list[EpisodeResult]) -> dict:
         "execution_gap_se": _se(gaps),
         "failures": failures,
         "seeds": [r.seed for r in results],
+        # the task's own progress at the end of each trial (hits on the drum, the duck's
+        # height above the water in m)
+        "final_progress": [r.progress for r in results],
     }
 
 
