@@ -93,10 +93,21 @@ def stage_run(app, task: str, seconds: float) -> None:
         raise SystemExit(f"screenshot_demo: could not start a run: {panel.feedback.content}")
     steps = round(seconds / session.control_dt)
     deadline = time.monotonic() + 20 * seconds + 60
-    while session.steps < steps and session.readouts().status == "running":
-        if time.monotonic() > deadline:
+
+    def drawn() -> bool:  # the latest replan's samples (and Compare's) are in the scene
+        plan = session.drawn_plan
+        if panel.policy.value == "Expert":
+            return True
+        return (
+            plan is not None
+            and len(plan.samples) == session.num_samples
+            and (not panel.compare.value or plan.compare_samples is not None)
+        )
+
+    while session.readouts().status == "running" and time.monotonic() < deadline:
+        if session.steps >= steps and drawn():
             break
-        time.sleep(0.1)
+        time.sleep(0.05)
     panel.pause.value = True
 
 

@@ -293,15 +293,15 @@ def test_policy_run_draws_samples_compare_and_previous_window(duck):
     assert panel.status.value == "running", panel.feedback.content
     wait_for(
         lambda: (
-            session.last_plan is not None
-            and session.last_plan.prev_window is not None
-            and session.last_plan.compare_samples is not None
-            and len(session.last_plan.samples) == 4
+            session.drawn_plan is not None
+            and session.drawn_plan.prev_window is not None
+            and session.drawn_plan.compare_samples is not None
+            and len(session.drawn_plan.samples) == 4
         ),
         timeout=60,
         what="a second replan",
     )
-    plan = session.last_plan
+    plan = session.drawn_plan
     assert plan.samples.shape == (4, 16, 7) and plan.compare_samples.shape == (4, 16, 7)
     assert plan.compare_method == "diffusion_policy"
     sets = duck.overlay.visible_sets  # line segments drawn: W - 1 per window

@@ -154,6 +154,8 @@ class Session:
             max_workers=1, thread_name_prefix="diffcontrol-overlay"
         )
         self._overlay_busy = False
+        self._overlay_request: tuple | None = None
+        self._overlay_lock = threading.Lock()
         self._overlay_executors: dict[tuple, Any] = {}
 
         self.task = task
@@ -168,7 +170,8 @@ class Session:
         self.compare = False
         self.steps = 0
         self.run: _Run | None = None
-        self.last_plan: Plan | None = None
+        self.last_plan: Plan | None = None  # the newest replan
+        self.drawn_plan: Plan | None = None  # the replan whose samples are drawn
         self.path: list[np.ndarray] = []
         self.execution_gap_cm: float | None = None
         self.latency_ms: float | None = None
@@ -360,6 +363,7 @@ class Session:
         self.task = task
         self.run = None
         self.last_plan = None
+        self.drawn_plan = None
         self.obs, self.info = None, {}
         available = self.policies.available(task, refresh=True)
         if available.get(self.method) is not None:
@@ -379,6 +383,7 @@ class Session:
     def _reset(self) -> None:
         self.run = None
         self.last_plan = None
+        self.drawn_plan = None
         self.steps = 0
         self.path = []
         self.execution_gap_cm = None
@@ -492,46 +497,64 @@ class Session:
             self.execution_gap_cm = float(np.linalg.norm(window[0, :3] - prev[h, :3]) * 100.0)
         plan = Plan(method=run.method, samples=window[None], prev_window=prev, step=self.steps)
         self.last_plan = plan
-        if self.view is not None:
-            self.view.plan(self, plan)
         n = max(1, int(self.num_samples))
         other = compare_partner(run.method) if self.compare else None
         if other is not None and self.policies.available(self.task).get(other) is not None:
             other = None
-        if (n > 1 or other is not None) and not self._overlay_busy:
+        if n == 1 and other is None:
+            self.drawn_plan = plan
+            if self.view is not None:
+                self.view.plan(self, plan)
+            return
+        # The full set replaces what is drawn when the overlay thread has it.
+        with self._overlay_lock:
+            self._overlay_request = (run, plan, obs, prev, n, other)
+            if self._overlay_busy:
+                return
             self._overlay_busy = True
-            self._overlay_pool.submit(self._sample_overlay, run, plan, obs, prev, n, other)
+        self._overlay_pool.submit(self._overlay_worker)
+
+    def _overlay_worker(self) -> None:
+        """On the overlay thread: serve the newest request until none is left. When sampling
+        is slower than replanning, replans in between are skipped, never queued up."""
+        while True:
+            with self._overlay_lock:
+                request, self._overlay_request = self._overlay_request, None
+                if request is None:
+                    self._overlay_busy = False
+                    return
+            try:
+                self._sample_overlay(*request)
+            except Exception:
+                traceback.print_exc()
 
     def _sample_overlay(
         self, run: _Run, plan: Plan, obs: dict, prev, n: int, other: str | None
     ) -> None:
-        """On the overlay thread: the rest of the running policy's samples and Compare's."""
-        try:
-            more = None
-            if n > 1:
-                more = self._overlay_executor(run.method, run.executor).sample(
-                    obs, n - 1, prev_window=prev
-                )
-            compare = None
-            if other is not None:
-                try:
-                    source = self.policies.executor(self.task, other)
-                    compare = self._overlay_executor(other, source).sample(obs, n, prev_window=prev)
-                except Exception as exc:
-                    self.message = f"Compare: {METHOD_LABELS[other]} failed ({exc})."
-            with self.lock:
-                if self.run is not run or self.last_plan is not plan:
-                    return  # a newer plan or another run: these samples are stale
-                if more is not None:
-                    plan.samples = np.concatenate([plan.samples, more], axis=0)
-                if compare is not None:
-                    plan.compare_method, plan.compare_samples = other, compare
-                if self.view is not None:
-                    self.view.plan(self, plan)
-        except Exception:
-            traceback.print_exc()
-        finally:
-            self._overlay_busy = False
+        """The rest of the running policy's samples and Compare's, from the replan's
+        observation and previous window; then the plan is drawn (all of it from that replan)."""
+        more = None
+        if n > 1:
+            more = self._overlay_executor(run.method, run.executor).sample(
+                obs, n - 1, prev_window=prev
+            )
+        compare = None
+        if other is not None:
+            try:
+                source = self.policies.executor(self.task, other)
+                compare = self._overlay_executor(other, source).sample(obs, n, prev_window=prev)
+            except Exception as exc:
+                self.message = f"Compare: {METHOD_LABELS[other]} failed ({exc})."
+        with self.lock:
+            if self.run is not run:
+                return  # reset or another run since: nothing of this belongs on screen
+            if more is not None:
+                plan.samples = np.concatenate([plan.samples, more], axis=0)
+            if compare is not None:
+                plan.compare_method, plan.compare_samples = other, compare
+            self.drawn_plan = plan
+            if self.view is not None:
+                self.view.plan(self, plan)
 
     def _overlay_executor(self, method: str, source):
         """A second executor around the same policy weights, for the overlay thread: its own
