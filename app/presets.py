@@ -34,10 +34,18 @@ DIFFUSION_METHODS = ("diffusion_policy", "diff_control")
 BASELINE_STEPS = {"duck": 2000, "drum": 2000}
 
 
+# Learning rate of the diffusion methods where it differs from TRAIN's: on the drum, 3e-4 left
+# the loss at 0.035 after 3000 steps with jagged windows (z jumping 5-10 cm between steps);
+# 1e-3 reached 0.022 (base) and 0.018 (transition model) in the same steps.
+DIFFUSION_LR = {"drum": 1e-3}
+
+
 def train_preset(task: str, method: str) -> dict[str, Any]:
     preset = dict(TRAIN[task])
     if method not in DIFFUSION_METHODS and task in BASELINE_STEPS:
         preset["steps"] = BASELINE_STEPS[task]
+    if method in DIFFUSION_METHODS and task in DIFFUSION_LR:
+        preset["lr"] = DIFFUSION_LR[task]
     return preset
 
 
