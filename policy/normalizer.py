@@ -13,8 +13,8 @@ from torch import nn
 
 from policy.errors import ConfigError
 
-# A dimension whose range is smaller than this is treated as constant: it maps to 0 and back
-# to its value instead of blowing up a division.
+# A dimension whose range is smaller than this is treated as constant: it maps to 0, and back
+# to its value, instead of blowing up a division.
 _MIN_RANGE = 1e-6
 
 
@@ -64,5 +64,6 @@ class MinMaxNormalizer(nn.Module):
         return (x - mid) / half
 
     def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
-        mid, half = self._scale()
-        return y * half + mid
+        # The true half-range, so that a constant dimension maps back to its value whatever y.
+        mid = (self.high + self.low) / 2
+        return y * ((self.high - self.low) / 2) + mid

@@ -85,3 +85,15 @@ def test_a_zarr_replay_buffer_is_read(tmp_path):
     assert buf["attrs"]["task"] == "drum"
     with pytest.raises(DatasetError, match="no 'data/image'"):
         load_replay_buffer(tmp_path / "d.zarr", keys=("image",))
+
+
+def test_normaliser_maps_the_range_to_unit_interval_and_a_constant_dimension_back_to_itself():
+    from policy.normalizer import MinMaxNormalizer
+
+    norm = MinMaxNormalizer(2).fit(np.array([[0.0, 5.0], [2.0, 5.0], [1.0, 5.0]]))
+    x = torch.tensor([[0.0, 5.0], [2.0, 5.0]])
+    assert torch.allclose(norm.normalize(x), torch.tensor([[-1.0, 0.0], [1.0, 0.0]]))
+    # whatever the network outputs for the constant dimension, it comes back as the constant
+    y = torch.tensor([[0.3, -1.0], [-0.5, 1.0]])
+    assert torch.allclose(norm.unnormalize(y)[:, 1], torch.tensor([5.0, 5.0]))
+    assert torch.allclose(norm.unnormalize(norm.normalize(x)), x)
