@@ -36,8 +36,9 @@ BASELINE_STEPS = {"duck": 2000, "drum": 2000}
 
 # Learning rate of the diffusion methods where it differs from TRAIN's: on the drum, 3e-4 left
 # the loss at 0.035 after 3000 steps with jagged windows (z jumping 5-10 cm between steps);
-# 1e-3 reached 0.022 (base) and 0.018 (transition model) in the same steps.
-DIFFUSION_LR = {"drum": 1e-3}
+# 1e-3 reached 0.022 (base) and 0.018 (transition model) in the same steps. On the duck, 0.032
+# against 0.014 (base), and the execution gap fell from 7 cm to about 3 cm.
+DIFFUSION_LR = {"drum": 1e-3, "duck": 1e-3}
 
 
 def train_preset(task: str, method: str) -> dict[str, Any]:
