@@ -29,6 +29,11 @@ VISION_WIDTH = 16
 
 DIFFUSION_METHODS = ("diffusion_policy", "diff_control")
 
+# Steps of each diffusion stage where they differ from TRAIN's: the drum's one-step strikes are
+# the hardest feature to denoise; doubling its steps halved the execution gap (2.7 -> 1.3 cm for
+# Diffusion Policy) and still fits the 45-minute CPU budget (about 20 minutes per stage pair).
+DIFFUSION_STEPS = {"drum": 6000}
+
 # The regression baselines converge in fewer steps than a diffusion model (they fit one mean
 # window rather than a denoising field over all noise levels).
 BASELINE_STEPS = {"duck": 2000, "drum": 2000}
@@ -47,6 +52,8 @@ def train_preset(task: str, method: str) -> dict[str, Any]:
         preset["steps"] = BASELINE_STEPS[task]
     if method in DIFFUSION_METHODS and task in DIFFUSION_LR:
         preset["lr"] = DIFFUSION_LR[task]
+    if method in DIFFUSION_METHODS and task in DIFFUSION_STEPS:
+        preset["steps"] = DIFFUSION_STEPS[task]
     return preset
 
 
