@@ -58,11 +58,9 @@ class DiffControlPolicy(DiffusionPolicy):
     def control(
         self,
         sample: torch.Tensor,
-        timestep: torch.Tensor,
-        obs_feature: torch.Tensor,
+        cond: torch.Tensor,
         prev_norm: torch.Tensor | None,
     ) -> ControlResiduals | None:
         if prev_norm is None:
             return None
-        cond = self.unet.condition(timestep, obs_feature)
         return self.transition(sample, prev_norm, cond)

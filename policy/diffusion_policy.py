@@ -98,11 +98,13 @@ class DiffusionPolicy(Policy):
     def control(
         self,
         sample: torch.Tensor,
-        timestep: torch.Tensor,
-        obs_feature: torch.Tensor,
+        cond: torch.Tensor,
         prev_norm: torch.Tensor | None,
     ) -> ControlResiduals | None:
-        """Features added to the base U-Net; none for the stateless policy."""
+        """Features added to the base U-Net; none for the stateless policy.
+
+        cond: (B, cond_dim), the base's FiLM vector for this denoising step.
+        """
         return None
 
     def predict_noise(
@@ -113,8 +115,10 @@ class DiffusionPolicy(Policy):
         prev_norm: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """eps for a noisy normalised window (B, W, A) at steps (B,), features (B, obs_dim)."""
-        control = self.control(sample, timestep, obs_feature, prev_norm)
-        return self.unet(sample, timestep, obs_feature, control)
+        # The FiLM vector is computed once and shared by the transition model and the base.
+        cond = self.unet.condition(timestep, obs_feature)
+        control = self.control(sample, cond, prev_norm)
+        return self.unet(sample, timestep, obs_feature, control, cond=cond)
 
     # ---- training ---------------------------------------------------------------------
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -227,12 +227,15 @@ class ConditionalUnet1D(nn.Module):
         timestep: torch.Tensor,
         obs_feature: torch.Tensor,
         control: ControlResiduals | None = None,
+        cond: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """sample: (B, W, A) noisy window; timestep: (B,); obs_feature: (B, obs_dim).
+        """sample: (B, W, A) noisy window; timestep: (B,); obs_feature: (B, obs_dim);
+        cond: the FiLM vector `condition(timestep, obs_feature)` if the caller already has it.
 
         Returns the predicted noise, (B, W, A).
         """
-        cond = self.condition(timestep, obs_feature)
+        if cond is None:
+            cond = self.condition(timestep, obs_feature)
         x = sample.transpose(1, 2)
         skips = []
         for level in self.down:
