@@ -17,7 +17,9 @@ class HitCounter:
 
     start_force: float = 2.0
     end_force: float = 0.2
-    quiet_time: float = 0.03
+    # 80 ms: the springy head throws a stick pressed onto it back more than 30 ms apart, while
+    # two real strikes at 10 Hz control are at least 200 ms apart (down, up, down).
+    quiet_time: float = 0.08
     hits: int = 0
     active: bool = False  # inside a hit (force has not been quiet long enough yet)
     quiet_for: float = 0.0  # how long the force has stayed below end_force (s)

@@ -121,8 +121,11 @@ class DuckExpert(_Expert):
 class DrumExpert(_Expert):
     """Go to a hover pose over the drum, wait, strike three times, return to the same hover.
 
-    Each strike is one step down onto the head and one step back up to the hover pose,
-    followed by 1-2 steps of hover: three strikes take 9-12 steps, inside one window (W=16).
+    Each strike is a V over three steps: halfway down, onto the head, halfway up, then 1-2
+    steps at the hover pose; the strikes are 4-5 steps apart and the three take 11-13 steps
+    from the first stroke down to the last one up, inside one window (W=16). A one-step dip
+    (the first design) was a single-sample spike that the trained U-Nets smoothed into
+    shallow dips missing the head; the V spans three samples.
     The expert counts the hits the drum registered, so a glancing strike is repeated.
     """
 
@@ -138,7 +141,7 @@ class DrumExpert(_Expert):
         self.rpy = np.array([*rng.uniform(-0.06, 0.06, 2), rng.uniform(-0.2, 0.2)])
         self.speed = rng.uniform(0.08, 0.14)
         self.wait = int(rng.integers(4, 10))
-        self.depth = lambda: rng.uniform(0.01, 0.025)  # commanded depth below the head
+        self.depth = lambda: rng.uniform(0.015, 0.03)  # commanded depth below the head
         self.gap = lambda: int(rng.integers(1, 3))
         self.phase = "approach"
         self.queue: list[np.ndarray] = []
@@ -161,7 +164,9 @@ class DrumExpert(_Expert):
                 else:
                     down = self.hover.copy()
                     down[2] = self.head_z + STICK_TIP_RADIUS - self.depth()
-                    self.queue = [down, self.hover.copy()] + [self.hover.copy()] * self.gap()
+                    half = self.hover.copy()
+                    half[2] = 0.5 * (self.hover[2] + down[2])
+                    self.queue = [half, down, half.copy()] + [self.hover.copy()] * self.gap()
             if self.queue:
                 self.target = self.queue.pop(0)
         if self.phase == "rest":
