@@ -212,3 +212,36 @@ def test_dragging_the_duck_gizmo_moves_the_duck(app, page):
     moved = duck_position(env) - start
     assert abs(moved[0]) < 0.02, f"dragging along y moved the duck along x: {moved}"
     page.screenshot(path=str(ARTIFACTS / "after-drag.png"))
+
+
+def test_two_tabs_watch_and_drive_the_same_simulation(app, page):
+    """A second tab joins the running server, its panel edits reach the first tab, and closing
+    it leaves the server and the first tab working."""
+    # Another window of the same browser (its own context, as a second user would have).
+    second = page.context.browser.new_page(viewport=VIEWPORT)
+    second.set_default_timeout(60_000)
+    second.goto(f"http://127.0.0.1:{app.port}/")
+    second.get_by_role("button", name="Run").wait_for()
+    wait_for(lambda: len(app.server.get_clients()) == 2, what="the second tab to connect")
+    text = "lift the rubber duck out of the tank with the ladle"
+    box = row(second, "Instruction").locator("input")
+    box.fill(text)
+    box.press("Enter")
+    wait_for(lambda: app.panel.instruction.value == text, what="the second tab's text to arrive")
+    first_box = row(page, "Instruction").locator("input")
+    wait_for(lambda: first_box.input_value() == text, what="the first tab to show the same text")
+    second.get_by_role("button", name="Run").click()
+    wait_for(lambda: app.session.steps > 0, what="the run started in the second tab")
+    status = row(page, "Status").locator("input")
+    wait_for(
+        lambda: status.input_value() in ("running", "success"),
+        what="the first tab to say running",
+    )
+    second.screenshot(path=str(ARTIFACTS / "second-tab.png"))
+    second.close()
+    wait_for(lambda: len(app.server.get_clients()) == 1, what="the server to drop the closed tab")
+    steps = app.session.steps
+    wait_for(
+        lambda: app.session.steps > steps or status.input_value() == "success",
+        what="the run to go on after the second tab closed",
+    )
