@@ -1,0 +1,110 @@
+"""What the demo's drum overlay shows, counted over closed-loop runs.
+
+    python scripts/drum_picture.py [--episodes 5] [--samples 8] [--run diff_control] [--json]
+
+Runs the drum as `diffcontrol demo --task drum` does with Compare on: one policy (`--run`)
+drives the arm; at every replan both Diff-Control and Diffusion Policy sample `--samples`
+windows from the same observation (Diff-Control also from the window it generated h steps
+earlier). A window "strikes" if its z goes below 4 cm above the drum head (the hover pose is
+7.5-10.5 cm above it). Replans are grouped by the hits counted so far; for each group the
+script prints how many replans there were, the mean share of each method's windows that strike
+and how many replans were "split" (between a quarter and three quarters of the windows strike:
+both z-modes on screen at once). Uses the shipped checkpoints; episode seeds 10000 onwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+STRIKE_ABOVE_HEAD = 0.04  # m
+METHODS = ("diff_control", "diffusion_policy")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--samples", type=int, default=8)
+    parser.add_argument("--run", default="diff_control", choices=METHODS)
+    parser.add_argument("--seed", type=int, default=10_000, help="first episode seed")
+    parser.add_argument("--json", action="store_true", help="print one JSON object last")
+    args = parser.parse_args()
+    if args.episodes < 1 or args.samples < 2:
+        parser.error("--episodes must be >= 1 and --samples >= 2")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    sys.path.insert(0, str(REPO))
+    import scenes
+    from app.checkpoints import load_executor
+    from app.observation import policy_obs
+    from policy.errors import CheckpointError
+    from policy.language import get_text_encoder
+
+    try:
+        executors = {m: load_executor("drum", m, seed=args.seed) for m in METHODS}
+    except CheckpointError as exc:
+        print(f"drum_picture: {exc}", file=sys.stderr)
+        return 2
+    encoder = get_text_encoder()
+    env = scenes.make("drum")
+    runner = executors[args.run]
+    rows: list[dict] = []
+    outcomes = []
+    for episode in range(args.episodes):
+        seed = args.seed + episode
+        obs, info = env.reset(seed=seed)
+        lang = encoder.encode([env.unwrapped.instruction])[0]
+        head = float(env.unwrapped.drum_pos[2])
+        for executor in executors.values():
+            executor.reset(seed=seed)
+        hits, done = 0, False
+        while not done:
+            pobs = policy_obs(obs, lang)
+            prev = None if runner.prev_window is None else np.array(runner.prev_window)
+            row = {"episode": seed, "hits": hits}
+            for method, executor in executors.items():
+                samples = executor.sample(pobs, num_samples=args.samples, prev_window=prev)
+                strikes = samples[:, :, 2].min(axis=1) < head + STRIKE_ABOVE_HEAD
+                row[method] = float(strikes.mean())
+            rows.append(row)
+            for action in runner.act(pobs):
+                obs, _, terminated, truncated, info = env.step(action)
+                hits = int(info["hits"])
+                if terminated or truncated:
+                    done = True
+                    break
+        outcomes.append({"seed": seed, "success": bool(info["success"]), "hits": hits})
+    env.close()
+
+    groups = {}
+    for label, keep in (
+        ("0 hits", lambda h: h == 0),
+        ("1-2 hits", lambda h: h in (1, 2)),
+        ("3+ hits", lambda h: h >= 3),
+    ):
+        chosen = [r for r in rows if keep(r["hits"])]
+        groups[label] = {"replans": len(chosen)}
+        for method in METHODS:
+            shares = np.array([r[method] for r in chosen])
+            groups[label][method] = {
+                "strike_share": round(float(shares.mean()), 3) if len(chosen) else None,
+                "split_replans": int(np.sum((shares >= 0.25) & (shares <= 0.75))),
+            }
+    print(f"drum, {args.run} driving, {args.samples} windows per method per replan")
+    print(f"{'hits so far':<12}{'replans':>8}  strike share (split replans)")
+    for label, g in groups.items():
+        cells = "  ".join(f"{m}: {g[m]['strike_share']} ({g[m]['split_replans']})" for m in METHODS)
+        print(f"{label:<12}{g['replans']:>8}  {cells}")
+    print("episodes:", ", ".join(f"{o['seed']}: {o['hits']} hits" for o in outcomes))
+    if args.json:
+        print(json.dumps({"settings": vars(args), "groups": groups, "episodes": outcomes}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
