@@ -29,10 +29,11 @@ VISION_WIDTH = 16
 
 DIFFUSION_METHODS = ("diffusion_policy", "diff_control")
 
-# Steps of each diffusion stage where they differ from TRAIN's: the drum's one-step strikes are
-# the hardest feature to denoise; doubling its steps halved the execution gap (2.7 -> 1.3 cm for
-# Diffusion Policy) and still fits the 45-minute CPU budget (about 20 minutes per stage pair).
-DIFFUSION_STEPS = {"drum": 6000}
+# Steps of each diffusion stage where they differ from TRAIN's. On the drum, 3000 -> 6000 steps
+# halved the execution gap (2.7 -> 1.3 cm for Diffusion Policy); 10000 per stage is about 20
+# minutes for the base and 15 for the transition model on two CPU threads, inside the 45-minute
+# budget of each run.
+DIFFUSION_STEPS = {"drum": 10000}
 
 # The regression baselines converge in fewer steps than a diffusion model (they fit one mean
 # window rather than a denoising field over all noise levels).
