@@ -32,8 +32,9 @@ DIFFUSION_METHODS = ("diffusion_policy", "diff_control")
 # Steps of each diffusion stage where they differ from TRAIN's. On the drum, 3000 -> 6000 steps
 # halved the execution gap (2.7 -> 1.3 cm for Diffusion Policy); 10000 per stage is about 20
 # minutes for the base and 15 for the transition model on two CPU threads, inside the 45-minute
-# budget of each run.
-DIFFUSION_STEPS = {"drum": 10000}
+# budget of each run. The duck's 3000 steps (31 epochs of its 50 demonstrations) left Diffusion
+# Policy at 12 % and Diff-Control at 36 %; 8000 is about 15 + 11 minutes.
+DIFFUSION_STEPS = {"drum": 10000, "duck": 8000}
 
 # The regression baselines converge in fewer steps than a diffusion model (they fit one mean
 # window rather than a denoising field over all noise levels).
