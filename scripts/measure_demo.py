@@ -1,5 +1,6 @@
 """Measure the demo with a real browser attached: real-time factor, frames sent per second and
-policy latency for Diff-Control (Compare on), Diffusion Policy and Expert, 20 s each.
+policy latency (median over the run's replans) for Diff-Control (Compare on), Diffusion
+Policy and Expert, 20 s each.
 
     python scripts/measure_demo.py [--task duck|drum] [--seconds 20]
 
@@ -14,6 +15,8 @@ import os
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -56,15 +59,18 @@ def main() -> int:
                 panel.on_run()
                 steps0, frames0 = app.session.steps, app.session.rate.frames_sent
                 t0 = time.monotonic()
+                latencies = []  # the readout every 0.2 s: each replan's value, ~4 times
                 while (
                     time.monotonic() - t0 < args.seconds
                     and app.session.readouts().status == "running"
                 ):
                     time.sleep(0.2)
+                    if app.session.readouts().latency_ms is not None:
+                        latencies.append(app.session.readouts().latency_ms)
                 dt = time.monotonic() - t0
                 rtf = (app.session.steps - steps0) * 0.1 / dt
                 fps = (app.session.rate.frames_sent - frames0) / dt
-                latency = app.session.readouts().latency_ms
+                latency = float(np.median(latencies)) if latencies else None
                 label = f"{args.task}, {method}" + (
                     ", Compare on, 8 + 8 samples" if compare else ""
                 )

@@ -6,6 +6,8 @@ the page in headless chromium and saves a PNG.
 
     python scripts/screenshot_demo.py                      # docs/img/demo.png, duck task
     python scripts/screenshot_demo.py --task cosine --out docs/img/demo_cosine.png
+    python scripts/screenshot_demo.py --task drum --hits 3 --view "Close-up (side)" \
+        --out docs/img/demo_drum.png          # the first replan after the third hit
 """
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ def main() -> int:
     parser.add_argument(
         "--seconds", type=float, default=4.0, help="simulated seconds before the shot"
     )
+    parser.add_argument(
+        "--hits", type=int, default=0, help="drum: run on until this many hits are counted"
+    )
+    parser.add_argument("--view", default=None, help="the panel's View, e.g. 'Close-up (side)'")
     parser.add_argument("--width", type=int, default=1400)
     parser.add_argument("--height", type=int, default=860)
     args = parser.parse_args()
@@ -51,8 +57,11 @@ def main() -> int:
 
     app = DemoApp(task=args.task, port=0, stream_hz=2.0)
     try:
+        if args.view is not None and args.view not in app.panel.view.options:
+            print(f"screenshot_demo: --view must be one of {app.panel.view.options}")
+            return 2
         if args.task != "cosine":
-            stage_run(app, args.task, args.seconds)
+            stage_run(app, args.task, args.seconds, args.hits)
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": args.width, "height": args.height})
@@ -60,6 +69,8 @@ def main() -> int:
             page.goto(f"http://127.0.0.1:{app.port}/")
             page.get_by_text("Task", exact=True).wait_for()
             page.locator("canvas").first.wait_for()
+            if args.view is not None:  # the view moves the cameras of connected clients
+                app.panel.view.value = args.view
             time.sleep(4)  # meshes arrive, SwiftShader draws them
             # viser warns that WebGL is software-rendered: true here, noise in a picture.
             warning = page.get_by_text("Software WebGL rendering detected")
@@ -79,8 +90,9 @@ def main() -> int:
     return 0
 
 
-def stage_run(app, task: str, seconds: float) -> None:
-    """Run the best available policy for `seconds` of simulated time, then pause."""
+def stage_run(app, task: str, seconds: float, hits: int = 0) -> None:
+    """Run the best available policy for `seconds` of simulated time (and, on the drum, until
+    `hits` hits are counted and a replan after that is drawn), then pause."""
     panel, session = app.panel, app.session
     available = session.policies.available(task)
     if available.get("diff_control") is None:
@@ -94,18 +106,23 @@ def stage_run(app, task: str, seconds: float) -> None:
     steps = round(seconds / session.control_dt)
     deadline = time.monotonic() + 20 * seconds + 60
 
+    counted_at: int | None = None  # the step at which `hits` hits were first seen
+
     def drawn() -> bool:  # the latest replan's samples (and Compare's) are in the scene
         plan = session.drawn_plan
         if panel.policy.value == "Expert":
             return True
         return (
             plan is not None
+            and plan.step > (counted_at or 0)
             and len(plan.samples) == session.num_samples
             and (not panel.compare.value or plan.compare_samples is not None)
         )
 
     while session.readouts().status == "running" and time.monotonic() < deadline:
-        if session.steps >= steps and drawn():
+        if counted_at is None and (session.readouts().hits or 0) >= hits:
+            counted_at = session.steps if hits else 0
+        if session.steps >= steps and counted_at is not None and drawn():
             break
         time.sleep(0.05)
     panel.pause.value = True
