@@ -348,7 +348,12 @@ def test_cli_prints_url_takes_next_port_and_stops_on_ctrl_c():
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        env = dict(os.environ, DIFFCONTROL_ASSETS=str(REPO / "tests" / "no-assets"))
+        # PYTHONFAULTHANDLER: if it hangs, SIGABRT makes it print every thread's stack.
+        env = dict(
+            os.environ,
+            DIFFCONTROL_ASSETS=str(REPO / "tests" / "no-assets"),
+            PYTHONFAULTHANDLER="1",
+        )
         proc = subprocess.Popen(
             [*CLI, "demo", "--task", "cosine", "--port", str(port)],
             cwd=REPO,
@@ -371,7 +376,13 @@ def test_cli_prints_url_takes_next_port_and_stops_on_ctrl_c():
                 pass
         finally:
             proc.send_signal(signal.SIGINT)
-            out, _ = proc.communicate(timeout=30)
+            try:
+                # Generous: once (CI, right after installing) it took over 30 s.
+                out, _ = proc.communicate(timeout=90)
+            except subprocess.TimeoutExpired:
+                proc.send_signal(signal.SIGABRT)
+                out, _ = proc.communicate(timeout=30)
+                raise AssertionError(f"Ctrl-C did not stop the demo in 90 s:\n{out}") from None
     assert proc.returncode == 0, out
     assert "Traceback" not in out
 
