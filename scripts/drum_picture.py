@@ -6,7 +6,7 @@ Runs the drum as `diffcontrol demo --task drum` does with Compare on: one policy
 drives the arm; at every replan both Diff-Control and Diffusion Policy sample `--samples`
 windows from the same observation (Diff-Control also from the window it generated h steps
 earlier). A window "strikes" if its z goes below 4 cm above the drum head (the hover pose is
-7.5-10.5 cm above it). Replans are grouped by the hits counted so far; for each group the
+7.4-10.4 cm above it). Replans are grouped by the hits counted so far; for each group the
 script prints how many replans there were, the mean share of each method's windows that strike
 and how many replans were "split" (between a quarter and three quarters of the windows strike:
 both z-modes on screen at once). Uses the shipped checkpoints; episode seeds 10000 onwards.
