@@ -55,8 +55,11 @@ def run(args: argparse.Namespace) -> int:
         )
     except OSError as exc:
         raise CliError(f"could not start the server on {args.host}:{args.port}: {exc}") from exc
-    # `kill` (SIGTERM) shuts down as cleanly as Ctrl-C.
+    # `kill` (SIGTERM) shuts down as cleanly as Ctrl-C. SIGINT is set explicitly: a process
+    # started in the background by a non-interactive shell inherits it ignored, and Python
+    # then leaves it ignored.
     signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     host = "localhost" if app.host in ("127.0.0.1", "localhost") else app.host
     print(
         f"diffcontrol demo: open http://{host}:{app.port} in a browser (Ctrl-C to stop)", flush=True

@@ -354,10 +354,13 @@ def test_cli_prints_url_takes_next_port_and_stops_on_ctrl_c():
             DIFFCONTROL_ASSETS=str(REPO / "tests" / "no-assets"),
             PYTHONFAULTHANDLER="1",
         )
+        # Started with SIGINT ignored, as a non-interactive shell starts a background job:
+        # the demo must still stop on it.
         proc = subprocess.Popen(
             [*CLI, "demo", "--task", "cosine", "--port", str(port)],
             cwd=REPO,
             env=env,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
@@ -377,12 +380,11 @@ def test_cli_prints_url_takes_next_port_and_stops_on_ctrl_c():
         finally:
             proc.send_signal(signal.SIGINT)
             try:
-                # Generous: once (CI, right after installing) it took over 30 s.
-                out, _ = proc.communicate(timeout=90)
+                out, _ = proc.communicate(timeout=30)
             except subprocess.TimeoutExpired:
                 proc.send_signal(signal.SIGABRT)
                 out, _ = proc.communicate(timeout=30)
-                raise AssertionError(f"Ctrl-C did not stop the demo in 90 s:\n{out}") from None
+                raise AssertionError(f"Ctrl-C did not stop the demo in 30 s:\n{out}") from None
     assert proc.returncode == 0, out
     assert "Traceback" not in out
 
