@@ -41,8 +41,15 @@ def run_episode(
     encoder=None,
     instruction: str | None = None,
     occlude_from: int | None = None,
+    num_samples: int = 1,
+    on_replan=None,
 ) -> EpisodeResult:
-    """Roll `executor` (a policy.runner.WindowExecutor) out in `env` for one episode."""
+    """Roll `executor` (a policy.runner.WindowExecutor) out in `env` for one episode.
+
+    With `num_samples` > 1 every replan samples that many windows and executes the first (all
+    are in `executor.last_samples`, as the demo draws them). `on_replan(obs, prev_window,
+    info)`, if given, is called after each replan with the policy observation, the window that
+    conditioned it (None at the first) and the env's latest info."""
     obs, info = env.reset(seed=seed)
     env.unwrapped.set_occluded(False)
     text = instruction or env.unwrapped.instruction
@@ -59,7 +66,11 @@ def run_episode(
     steps = 0
     done = False
     while not done:
-        actions = executor.act(policy_obs(obs, lang))
+        pobs = policy_obs(obs, lang)
+        prev = executor.prev_window
+        actions = executor.act(pobs, num_samples=num_samples)
+        if on_replan is not None:
+            on_replan(pobs, prev, info)
         if tail is not None:
             gaps.append(float(np.linalg.norm(actions[0, :3] - tail[:3]) * 100.0))
         for k, action in enumerate(actions):

@@ -3,9 +3,9 @@
     python scripts/drum_picture.py [--episodes 5] [--samples 8] [--run diff_control] [--json]
 
 Runs the drum as `diffcontrol demo --task drum` does with Compare on: one policy (`--run`)
-drives the arm; at every replan both Diff-Control and Diffusion Policy sample `--samples`
-windows from the same observation (Diff-Control also from the window it generated h steps
-earlier). A window "strikes" if its z goes below 4 cm above the drum head (the hover pose is
+drives the arm through `app.rollout.run_episode`, sampling `--samples` windows at every replan
+and executing the first; the other policy samples as many from the same observation (and
+previous window). A window "strikes" if its z goes below 4 cm above the drum head (the hover pose is
 7.4-10.4 cm above it). Replans are grouped by the hits counted so far; for each group the
 script prints how many replans there were, the mean share of each method's windows that strike
 and how many replans were "split" (between a quarter and three quarters of the windows strike:
@@ -41,7 +41,7 @@ def main() -> int:
     sys.path.insert(0, str(REPO))
     import scenes
     from app.checkpoints import load_executor
-    from app.observation import policy_obs
+    from app.rollout import run_episode
     from policy.errors import CheckpointError
     from policy.language import get_text_encoder
 
@@ -53,32 +53,30 @@ def main() -> int:
     encoder = get_text_encoder()
     env = scenes.make("drum")
     runner = executors[args.run]
+    other = next(m for m in METHODS if m != args.run)
     rows: list[dict] = []
+
+    def record(pobs, prev, info) -> None:
+        # The running policy's windows are the ones it sampled for this replan (the first is
+        # executed); the other's come from the same observation and previous window.
+        head = float(env.unwrapped.drum_pos[2])
+        windows = {
+            args.run: runner.last_samples,
+            other: executors[other].sample(pobs, num_samples=args.samples, prev_window=prev),
+        }
+        row = {"hits": int(info.get("hits", 0))}
+        for method, samples in windows.items():
+            row[method] = float(np.mean(samples[:, :, 2].min(axis=1) < head + STRIKE_ABOVE_HEAD))
+        rows.append(row)
+
     outcomes = []
     for episode in range(args.episodes):
         seed = args.seed + episode
-        obs, info = env.reset(seed=seed)
-        lang = encoder.encode([env.unwrapped.instruction])[0]
-        head = float(env.unwrapped.drum_pos[2])
-        for executor in executors.values():
-            executor.reset(seed=seed)
-        hits, done = 0, False
-        while not done:
-            pobs = policy_obs(obs, lang)
-            prev = None if runner.prev_window is None else np.array(runner.prev_window)
-            row = {"episode": seed, "hits": hits}
-            for method, executor in executors.items():
-                samples = executor.sample(pobs, num_samples=args.samples, prev_window=prev)
-                strikes = samples[:, :, 2].min(axis=1) < head + STRIKE_ABOVE_HEAD
-                row[method] = float(strikes.mean())
-            rows.append(row)
-            for action in runner.act(pobs):
-                obs, _, terminated, truncated, info = env.step(action)
-                hits = int(info["hits"])
-                if terminated or truncated:
-                    done = True
-                    break
-        outcomes.append({"seed": seed, "success": bool(info["success"]), "hits": hits})
+        executors[other].reset(seed=seed)
+        result = run_episode(
+            env, runner, seed, encoder=encoder, num_samples=args.samples, on_replan=record
+        )
+        outcomes.append({"seed": seed, "success": result.success, **result.progress})
     env.close()
 
     groups = {}

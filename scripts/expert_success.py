@@ -1,6 +1,6 @@
 """Success rate and episode length of the scripted experts over many seeds.
 
-    python scripts/expert_success.py [--seeds 100] [--task duck drum]
+    python scripts/expert_success.py [--seeds 100] [--task duck drum] [--quiet-time S]
 
 Prints one line per task; the camera is off (it does not change the physics).
 """
@@ -19,9 +19,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=100)
     parser.add_argument("--task", nargs="+", default=["duck", "drum"])
+    parser.add_argument(
+        "--quiet-time",
+        type=float,
+        help="drum: the hit counter's quiet time in s (default: the task's, 0.08)",
+    )
     args = parser.parse_args()
     for task in args.task:
         env = scenes.make(task, camera=False)
+        if args.quiet_time is not None and task == "drum":
+            env.unwrapped.counter.quiet_time = args.quiet_time
         policy = scenes.expert(env)
         lengths, failed = [], []
         start = time.perf_counter()

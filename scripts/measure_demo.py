@@ -65,8 +65,9 @@ def main() -> int:
                     and app.session.readouts().status == "running"
                 ):
                     time.sleep(0.2)
-                    if app.session.readouts().latency_ms is not None:
-                        latencies.append(app.session.readouts().latency_ms)
+                    latency = app.session.readouts().latency_ms
+                    if latency is not None:
+                        latencies.append(latency)
                 dt = time.monotonic() - t0
                 rtf = (app.session.steps - steps0) * 0.1 / dt
                 fps = (app.session.rate.frames_sent - frames0) / dt

@@ -106,7 +106,9 @@ def stage_run(app, task: str, seconds: float, hits: int = 0) -> None:
     steps = round(seconds / session.control_dt)
     deadline = time.monotonic() + 20 * seconds + 60
 
-    counted_at: int | None = None  # the step at which `hits` hits were first seen
+    # The step at which `hits` hits were first seen (-1: none asked for); the shot waits for a
+    # plan made after it.
+    counted_at: int | None = -1 if hits == 0 else None
 
     def drawn() -> bool:  # the latest replan's samples (and Compare's) are in the scene
         plan = session.drawn_plan
@@ -114,14 +116,14 @@ def stage_run(app, task: str, seconds: float, hits: int = 0) -> None:
             return True
         return (
             plan is not None
-            and plan.step > (counted_at or 0)
+            and plan.step > counted_at
             and len(plan.samples) == session.num_samples
             and (not panel.compare.value or plan.compare_samples is not None)
         )
 
     while session.readouts().status == "running" and time.monotonic() < deadline:
         if counted_at is None and (session.readouts().hits or 0) >= hits:
-            counted_at = session.steps if hits else 0
+            counted_at = session.steps
         if session.steps >= steps and counted_at is not None and drawn():
             break
         time.sleep(0.05)

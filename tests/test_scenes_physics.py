@@ -155,9 +155,9 @@ def test_drum_succeeds_after_three_hits_and_a_rest(drum):
 def test_hit_counter_debounces_a_bouncing_signal():
     dt = 0.002
     counter = HitCounter()
-    # One strike: a 4 ms impact, bounces 14 and 66 ms after it began (the head throws a
-    # pressed stick back up to ~60 ms apart), each gap shorter than the 80 ms quiet time
-    # (the second longer than the old 30 ms), then silence; then a second strike.
+    # One strike: a 4 ms impact, bounces 14 and 66 ms after it began (a stick pressed onto
+    # the springy head can land again more than 30 ms later), each gap shorter than the 80 ms
+    # quiet time (the second longer than the old 30 ms), then silence; then a second strike.
     pulse = [0.0] * 5 + [50.0] * 2 + [0.0] * 5 + [8.0] + [0.0] * 25 + [3.0] + [0.0] * 50
     signal = pulse + pulse
     assert sum(counter.update(f, dt) for f in signal) == 2
