@@ -111,17 +111,20 @@ class WindowExecutor:
         obs: dict[str, np.ndarray],
         num_samples: int = 1,
         prev_window: np.ndarray | None = None,
+        denoising_steps: int | None = None,
     ) -> np.ndarray:
         """(N, W, A) sampled windows for one observation, conditioned on `prev_window` (or on
-        the executor's own previous window if None), without changing the executor's state."""
+        the executor's own previous window if None), without changing the executor's state.
+        `denoising_steps` overrides the executor's (diffusion methods) for this call."""
         prev = self.prev_window if prev_window is None else self._check_window(prev_window)
         batch = self._obs_batch(obs)
         prev_t = None
         if prev is not None and self.policy.uses_history:
             prev_t = torch.from_numpy(prev)[None].to(self.device)
         kwargs = {}
-        if self.policy.stochastic and self.denoising_steps is not None:
-            kwargs["steps"] = int(self.denoising_steps)
+        steps = self.denoising_steps if denoising_steps is None else denoising_steps
+        if self.policy.stochastic and steps is not None:
+            kwargs["steps"] = int(steps)
         with torch.no_grad():
             windows = self.policy.sample(
                 batch,
@@ -132,13 +135,20 @@ class WindowExecutor:
             )
         return windows[0].cpu().numpy()
 
-    def plan(self, obs: dict[str, np.ndarray], num_samples: int = 1) -> np.ndarray:
+    def plan(
+        self,
+        obs: dict[str, np.ndarray],
+        num_samples: int = 1,
+        denoising_steps: int | None = None,
+    ) -> np.ndarray:
         """Generate the next window (W, A) and make it the condition of the next call.
 
         With num_samples > 1 the first sample is executed and all are kept in `last_samples`
         for display."""
         start = time.perf_counter()
-        samples = self.sample(obs, num_samples=max(1, num_samples))
+        samples = self.sample(
+            obs, num_samples=max(1, num_samples), denoising_steps=denoising_steps
+        )
         self.last_latency_ms = (time.perf_counter() - start) * 1000.0
         self.last_samples = samples
         self.last_window = samples[0]
@@ -146,6 +156,11 @@ class WindowExecutor:
         self.calls += 1
         return samples[0]
 
-    def act(self, obs: dict[str, np.ndarray], num_samples: int = 1) -> np.ndarray:
+    def act(
+        self,
+        obs: dict[str, np.ndarray],
+        num_samples: int = 1,
+        denoising_steps: int | None = None,
+    ) -> np.ndarray:
         """(h, A): the actions to execute before the next call."""
-        return self.plan(obs, num_samples)[: self.execution_horizon]
+        return self.plan(obs, num_samples, denoising_steps)[: self.execution_horizon]
