@@ -63,10 +63,12 @@ class DiffusionPolicy(Policy):
     """The stateless diffusion policy; see the module docstring."""
 
     stochastic = True
+    #: the dataclass `method_options` is parsed into (Diff-Control extends it).
+    options_class: type[DiffusionOptions] = DiffusionOptions
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__(config)
-        self.options = options_from_dict(DiffusionOptions, config.method_options, config.method)
+        self.options = options_from_dict(self.options_class, config.method_options, config.method)
         self.unet_options = options_from_dict(UNetOptions, self.options.unet, config.method)
         self.unet_options.check_window(config.window)
         self.obs_encoder = ObservationEncoder(config)
