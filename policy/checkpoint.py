@@ -6,12 +6,15 @@
     <dir>/train_log.jsonl    one JSON line per logged training step (written by training)
 
 Loading checks each piece and says which is wrong: a missing directory or file, a corrupt
-JSON, truncated weights, weights that do not fit the config, or a checkpoint for another
-method or task than the caller expects.
+JSON or one missing a field, truncated weights, weights whose SHA-256 is not the one
+config.json recorded at save (a flipped bit, another checkpoint's weights copied in), NaN or
+infinite weights, weights that do not fit the config, or a checkpoint for another method or
+task than the caller expects. Checkpoints saved before the hash was recorded load unchecked.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -30,6 +33,8 @@ FORMAT = "diffcontrol-checkpoint/1"
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 LOG_FILE = "train_log.jsonl"
+# Fields every config.json must have (read by `load_checkpoint`).
+REQUIRED_FIELDS = ("method", "task", "normalizer", "config")
 
 
 def save_checkpoint(
@@ -74,6 +79,7 @@ def save_checkpoint(
     }
     tmp_weights = directory / (WEIGHTS_FILE + ".tmp")
     save_file(tensors, str(tmp_weights))
+    meta["weights_sha256"] = file_sha256(tmp_weights)
     tmp_config = directory / (CONFIG_FILE + ".tmp")
     tmp_config.write_text(json.dumps(meta, indent=2) + "\n")
     os.replace(tmp_weights, directory / WEIGHTS_FILE)
@@ -97,9 +103,21 @@ def read_checkpoint_config(directory: str | Path) -> dict[str, Any]:
         meta = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{path} is corrupt (not valid JSON: {exc}).") from exc
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT or "config" not in meta:
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a {FORMAT} config.")
+    missing = [key for key in REQUIRED_FIELDS if key not in meta]
+    if missing:
+        raise CheckpointError(f"{path} has no {', '.join(repr(k) for k in missing)} field.")
     return meta
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def load_checkpoint(
@@ -139,7 +157,19 @@ def load_checkpoint(
         tensors = load_file(str(weights_path))
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f"{weights_path} is truncated or corrupt ({exc}).") from exc
+    expected = meta.get("weights_sha256")
+    if expected is not None and file_sha256(weights_path) != expected:
+        raise CheckpointError(
+            f"{weights_path}: weights do not match {CONFIG_FILE}'s hash (the file was changed "
+            "or comes from another checkpoint)."
+        )
     tensors = {k: v.float() if v.is_floating_point() else v for k, v in tensors.items()}
+    bad = [k for k, v in tensors.items() if v.is_floating_point() and not v.isfinite().all()]
+    if bad:
+        raise CheckpointError(
+            f"{weights_path}: weights contain NaN or infinite values (in {bad[0]}"
+            f"{f' and {len(bad) - 1} more tensors' if len(bad) > 1 else ''})."
+        )
     try:
         policy.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

@@ -93,3 +93,53 @@ def test_weights_that_do_not_fit_the_config_are_reported(tmp_path, saved):
     (path / "config.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError):
         load_checkpoint(path)
+
+
+def test_a_flipped_bit_in_the_weights_is_caught_by_the_hash(saved):
+    _, path = saved
+    weights = path / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-3] ^= 0x01  # inside the last tensor's data: the file still parses
+    weights.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="weights do not match config.json's hash"):
+        load_checkpoint(path)
+
+
+def test_another_checkpoints_weights_copied_in_are_caught(tmp_path, saved):
+    policy, path = saved
+    with torch.no_grad():
+        for p in policy.transition.parameters():
+            p.add_(0.5)
+    other = save_checkpoint(tmp_path / "other", policy)
+    (path / "model.safetensors").write_bytes((other / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="weights do not match config.json's hash"):
+        load_checkpoint(path)
+
+
+def test_nan_weights_are_named_as_such(tmp_path, saved):
+    policy, _ = saved
+    with torch.no_grad():
+        next(policy.transition.parameters())[0] = float("nan")
+    path = save_checkpoint(tmp_path / "nan", policy)
+    with pytest.raises(CheckpointError, match="weights contain NaN"):
+        load_checkpoint(path)
+
+
+def test_a_checkpoint_saved_before_hashes_still_loads(saved):
+    policy, path = saved
+    meta = json.loads((path / "config.json").read_text())
+    del meta["weights_sha256"]
+    (path / "config.json").write_text(json.dumps(meta))
+    loaded = load_checkpoint(path)
+    for (k, v), w in zip(policy.state_dict().items(), loaded.state_dict().values(), strict=True):
+        assert torch.equal(v, w), k
+
+
+@pytest.mark.parametrize("field", ["method", "normalizer", "task", "config"])
+def test_a_config_missing_a_field_is_reported_in_one_line(saved, field):
+    _, path = saved
+    meta = json.loads((path / "config.json").read_text())
+    del meta[field]
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=f"has no '{field}' field"):
+        load_checkpoint(path)
