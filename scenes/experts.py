@@ -33,6 +33,7 @@ class _Expert:
         self.env = env.unwrapped
         self._episode = -1
         self.dt = self.env.control_dt
+        self.strategy = ""  # the way this episode is done, where a task has several
 
     def __call__(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
         if self.env.episode_id != self._episode:
@@ -47,17 +48,44 @@ class _Expert:
         raise NotImplementedError
 
 
-class DuckExpert(_Expert):
-    """Approach behind the duck, sink the bowl under it, slide beneath it, lift, hold.
+DUCK_STRATEGIES = ("left", "right")
+# Pauses are at most this many control steps (0.5 s): shorter than the execution horizon
+# h = 8, so every window a policy samples inside a pause also holds the motion that ends it
+# (a still image cannot tell how much of a pause is left). docs/scenes.md, "Duck expert".
+MAX_PAUSE = 5
+MISS_PROBABILITY = 0.2  # demonstrations whose first attempt lifts too early and comes again
+MAX_ATTEMPTS = 3
 
-    The bowl leads along the TCP's +x axis with the handle behind it, so the scoop runs
-    along the direction the bowl faces (roughly away from the robot, +-0.45 rad).
+
+class DuckExpert(_Expert):
+    """Come round one side of the duck, sink the bowl, slide under it, lift, hold.
+
+    Each demonstration draws, from its seed and not from the scene, the side the bowl comes
+    from: "right" turns the scoop direction 0.75-1.05 rad counter-clockwise from the line
+    robot -> duck (the bowl starts at the duck's right, seen from the robot, and slides
+    towards its left), "left" clockwise. The mean of the two is not a scoop: its start point
+    lies 3.5-9 cm from the duck instead of 11.5-13.5 cm, so the bowl sinks onto the duck.
+    It pauses 0-5 steps before sinking and after sinking, and in one demonstration in five it
+    lifts too early (a near miss), rises clear of the duck, goes back round the same side and
+    comes again; any attempt that lifts without the duck is corrected the same way.
+    The bowl leads along the TCP's +x axis with the handle behind it.
+
+    `strategy` forces the side ("left" / "right"; for checks), keeping every other draw.
     """
+
+    def __init__(self, env: gymnasium.Env, strategy: str | None = None) -> None:
+        if strategy not in (None, *DUCK_STRATEGIES):
+            raise SceneError(
+                f"strategy must be one of {', '.join(DUCK_STRATEGIES)} or None, got {strategy!r}."
+            )
+        super().__init__(env)
+        self.forced = strategy
 
     def _begin(self, rng: np.random.Generator, obs: dict[str, np.ndarray]) -> None:
         env = self.env
-        self.phase = "approach"
-        self.angle_offset = rng.uniform(-0.45, 0.45)
+        drawn = DUCK_STRATEGIES[int(rng.integers(2))]
+        side = {"left": -1.0, "right": 1.0}[self.forced or drawn]
+        side_angle = side * rng.uniform(1.1, 1.4)
         self.approach_height = rng.uniform(0.05, 0.08)  # bowl floor above the surface
         self.standoff = LADLE_RADIUS + rng.uniform(0.05, 0.07)
         self.depth = rng.uniform(0.066, 0.078)  # bowl floor below the surface
@@ -67,55 +95,77 @@ class DuckExpert(_Expert):
         self.lift_speed = rng.uniform(0.08, 0.12)
         self.lift_height = rng.uniform(0.10, 0.15)
         self.tilt = rng.uniform(-0.05, 0.05, 2)
-        self.pause = int(rng.integers(0, 3))
+        self.pauses = [int(rng.integers(0, MAX_PAUSE + 1)) for _ in range(2)]
+        self.pause_again = int(rng.integers(1, 4))  # after a miss, before coming again
+        # A near miss lifts while the bowl's centre is still 7.5-9 cm short of the duck.
+        self.miss_at = rng.uniform(0.075, 0.09) if rng.random() < MISS_PROBABILITY else 0.0
         self.surface = env.surface_z
+        self.attempts = 1
         self.lift_xy: np.ndarray | None = None
         # The bowl must fit between the duck and the tank wall: the room it needs.
         margin = LADLE_RADIUS + 0.025
         self.room = np.array([env.tank_bounds[0, :2] + margin, env.tank_bounds[1, :2] - margin])
         # The scoop direction is fixed once, from where the duck is at the start: the drawn
-        # one, or the nearest direction whose start point behind the duck leaves the bowl
-        # room (a duck near the robot-side wall is scooped from the side).
+        # side, or the nearest direction whose start point behind the duck leaves the bowl
+        # room (a duck near a wall may be scooped from the other side).
         duck = env.duck_pos[:2]
-        base_angle = np.arctan2(duck[1], duck[0]) + self.angle_offset
-        for turn in sorted(np.arange(-1.8, 1.81, 0.1), key=abs):
+        base_angle = np.arctan2(duck[1], duck[0])
+        for turn in sorted(np.arange(-1.8, 1.81, 0.05), key=lambda t: abs(t - side_angle)):
             u = np.array([np.cos(base_angle + turn), np.sin(base_angle + turn)])
             behind = duck - u * self.standoff
             if np.all(behind >= self.room[0]) and np.all(behind <= self.room[1]):
                 break
+        self.strategy = "right" if turn > 0 else "left"
         self.yaw = base_angle + turn
         self.u = u
         self.target = obs["ee_pose"][:3].copy()
+        self.phase, self.wait, self.after_wait = "approach", 0, ""
 
     def _act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
         env = self.env
         tcp = self.target
         duck = env.duck_pos[:2] + 0.3 * env.duck_velocity()[:2]  # a little look-ahead
         behind = np.clip(duck - self.u * self.standoff, self.room[0], self.room[1])
-        if self.phase == "approach":
+        if self.phase == "wait":  # a hesitation: hold the pose, then go on
+            self.wait -= 1
+            if self.wait <= 0:
+                self.phase = self.after_wait
+        elif self.phase == "approach":
             goal = np.array([*behind, self.surface + self.approach_height])
             self.target = _toward(tcp, goal, self.approach_speed * self.dt)
             if np.linalg.norm(self.target - goal) < 0.01:
-                self.phase = "descend"
+                self._pause_then("descend", self.pauses[0])
         elif self.phase == "descend":
             goal = np.array([*behind, self.surface - self.depth])
             self.target = _toward(tcp, goal, self.descend_speed * self.dt)
             if np.linalg.norm(self.target - goal) < 0.005:
-                self.phase = "pause" if self.pause else "slide"
-        elif self.phase == "pause":
-            self.pause -= 1
-            if self.pause <= 0:
-                self.phase = "slide"
+                self._pause_then("slide", self.pauses[1])
         elif self.phase == "slide":
             goal = np.array([*(duck + 0.01 * self.u), self.surface - self.depth])
             self.target = _toward(tcp, goal, self.slide_speed * self.dt)
-            if np.linalg.norm(self.target[:2] - duck) < 0.012:
+            gap = np.linalg.norm(self.target[:2] - duck)
+            if gap < 0.012 or (self.attempts == 1 and gap < self.miss_at):
                 self.phase = "lift"
                 self.lift_xy = self.target[:2].copy()
-        elif self.phase in ("lift", "hold"):
-            goal = np.array([*self.lift_xy, self.surface + self.lift_height])
+        elif self.phase == "lift":
+            # A miss rises only clear of the duck (its head is about 5 cm above the water).
+            missed = self.attempts == 1 and self.miss_at > 0.0
+            height = self.approach_height + 0.01 if missed else self.lift_height
+            goal = np.array([*self.lift_xy, self.surface + height])
             self.target = _toward(tcp, goal, self.lift_speed * self.dt)
+            if np.linalg.norm(self.target - goal) < 0.005:
+                if env.in_ladle() or self.attempts >= MAX_ATTEMPTS:
+                    self.phase = "hold"
+                else:  # the duck is still in the water: go round and come again
+                    self.attempts += 1
+                    self._pause_then("approach", self.pause_again)
         return np.array([*self.target, self.tilt[0], self.tilt[1], self.yaw, 0.0])
+
+    def _pause_then(self, phase: str, steps: int) -> None:
+        if steps > 0:
+            self.phase, self.wait, self.after_wait = "wait", steps, phase
+        else:
+            self.phase = phase
 
 
 class DrumExpert(_Expert):
@@ -175,7 +225,11 @@ class DrumExpert(_Expert):
 
 
 def expert(env: gymnasium.Env) -> Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]:
-    """The scripted expert of a duck or drum env: a callable (obs, info) -> action (7,)."""
+    """The scripted expert of a duck or drum env: a callable (obs, info) -> action (7,).
+
+    Its `strategy` attribute names the way the current episode is done ("left"/"right" for
+    the duck, "" for the drum), set on the episode's first action.
+    """
     task = getattr(env.unwrapped, "task", None)
     if task == "duck":
         return DuckExpert(env)
