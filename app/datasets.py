@@ -50,7 +50,8 @@ def robot_dataset(task: str, method: str, data: str) -> tuple[PolicyConfig, Wind
     from policy.language import EMBEDDING_MODEL, TextEncoder
     from scenes import task_config
 
-    buf = load_replay_buffer(data, keys=("image", "ee_pose", "target_pos"))
+    keys = ("image", "ee_pose", "target_pos")
+    buf = load_replay_buffer(data, keys=keys + (("occluded",) if _has_occluded(data) else ()))
     stored_task = buf["attrs"].get("task")
     if stored_task != task:
         raise DatasetError(f"The dataset at {data} is for task {stored_task!r}, not {task!r}.")
@@ -82,5 +83,25 @@ def robot_dataset(task: str, method: str, data: str) -> tuple[PolicyConfig, Wind
         episode_lang=lang,
         target_pos=buf["target_pos"],
         ee_pos=np.asarray(buf["ee_pose"])[:, :3],
+        occluded=buf.get("occluded"),
+        augment=_occlusion_augment(task, buf),
     )
     return config, dataset
+
+
+def _has_occluded(data: str) -> bool:
+    import zarr
+
+    return "data/occluded" in zarr.open_group(str(data), mode="r")
+
+
+def _occlusion_augment(task: str, buf: dict):
+    """The blocked-view swap of `app.presets.OCCLUSION_SWAP`, or None (see policy/augment.py)."""
+    from app.presets import OCCLUSION_SWAP
+    from policy.augment import OcclusionAugment, blocked_frames
+
+    prob = OCCLUSION_SWAP.get(task, 0.0)
+    if prob <= 0 or "occluded" not in buf:
+        return None
+    frames = blocked_frames(buf["image"], buf["occluded"])
+    return OcclusionAugment(frames, prob) if len(frames) else None

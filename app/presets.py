@@ -48,6 +48,24 @@ BASELINE_STEPS = {"duck": 2000, "drum": 2000}
 DIFFUSION_LR = {"drum": 1e-3, "duck": 1e-3}
 
 
+# Training for a blocked camera (issue 10), the same for every method of a task: the chance
+# that a training window's frame is swapped for one of the dataset's recorded blocked frames
+# (`policy.augment.OcclusionAugment`), on top of the occluder intervals recorded in the
+# demonstrations. docs/evaluation.md ("Occlusion") argues the figure. Tasks not listed, or
+# datasets without recorded blocked frames, train without it.
+OCCLUSION_SWAP = {"duck": 0.15}
+
+# Diff-Control's blind training (`DiffControlOptions.blind_transition_prob`): the share of the
+# transition model's training windows that are given the blocked view besides those already
+# blocked. docs/baselines.md says why; `--blind-transition-prob 0` is the ablation.
+BLIND_TRANSITION = {"duck": 0.5}
+
+
+def transition_options(task: str) -> dict[str, Any]:
+    """Diff-Control's own options for its stage two (`DiffControlPolicy.from_base`)."""
+    return {"blind_transition_prob": BLIND_TRANSITION.get(task, 0.0)}
+
+
 def train_preset(task: str, method: str) -> dict[str, Any]:
     preset = dict(TRAIN[task])
     if method not in DIFFUSION_METHODS and task in BASELINE_STEPS:

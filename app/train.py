@@ -25,6 +25,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="diff_control only: a trained diffusion_policy checkpoint to "
         "build on (default: train one into OUT/base first)",
     )
+    p.add_argument(
+        "--blind-transition-prob",
+        type=float,
+        help="diff_control only: share of the transition model's training windows shown the "
+        "blocked view (default: the task's preset; 0 trains as the paper does)",
+    )
     p.add_argument("--steps", type=int, help="optimiser steps (default: the task's preset)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
@@ -52,6 +58,12 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.base and args.method != "diff_control":
         raise CliError("--base only applies to --method diff_control.")
+    if args.blind_transition_prob is not None and args.method != "diff_control":
+        raise CliError("--blind-transition-prob only applies to --method diff_control.")
+    if args.blind_transition_prob is not None and not 0 <= args.blind_transition_prob < 1:
+        raise CliError(
+            f"--blind-transition-prob should be in [0, 1). Got {args.blind_transition_prob}."
+        )
     device = resolve_device(args.device)
     rank, _ = distributed_context(device)
     out = Path(args.out)
@@ -59,6 +71,11 @@ def run(args: argparse.Namespace) -> int:
     config, dataset = build_dataset(
         args.task, args.method, args.data, episodes=args.episodes, seed=args.seed
     )
+    # What the training windows were prepared with for a blocked camera (config.json).
+    augment = dataset.augment
+    data_meta = {"occlusion_augment": augment.describe() if augment is not None else None}
+    if dataset.occluded is not None:
+        data_meta["recorded_blocked_fraction"] = round(float(dataset.occluded.float().mean()), 4)
 
     def fit(policy):
         policy.fit_normalizers(
@@ -73,13 +90,26 @@ def run(args: argparse.Namespace) -> int:
             base_cfg = type(config).from_dict({**config.to_dict(), "method": "diffusion_policy"})
             base = fit(build_policy(base_cfg))
             _say(rank, f"stage 1/2: base diffusion policy -> {out / 'base'}")
-            train(base, dataset, train_cfg, out / "base", device, progress=not args.no_progress)
-        policy = DiffControlPolicy.from_base(base.cpu())
+            train(
+                base,
+                dataset,
+                train_cfg,
+                out / "base",
+                device,
+                progress=not args.no_progress,
+                extra_meta=data_meta,
+            )
+        from app.presets import transition_options
+
+        options = transition_options(args.task)
+        if args.blind_transition_prob is not None:
+            options["blind_transition_prob"] = args.blind_transition_prob
+        policy = DiffControlPolicy.from_base(base.cpu(), **options)
         _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
-        meta = {"base_checkpoint": str(args.base or out / "base")}
+        meta = {"base_checkpoint": str(args.base or out / "base"), **data_meta}
     else:
         policy = fit(build_policy(config))
-        meta = {}
+        meta = dict(data_meta)
     summary = train(
         policy, dataset, train_cfg, out, device, progress=not args.no_progress, extra_meta=meta
     )

@@ -34,6 +34,10 @@ class WindowDataset:
         image: (N, H, H, 3) uint8 camera frames, or None.
         episode_lang: (E, L) one sentence embedding per episode, or None.
         target_pos, ee_pos: (N, 3) auxiliary labels (ModAttn), or None.
+        occluded: (N,) bool, True where the recorded frame shows the camera occluder; batches
+            then carry it as ``occluded`` (B,).
+        augment: called on every batch before it is returned (e.g.
+            `policy.augment.OcclusionAugment`); None for none.
         full_windows_only: use only steps whose window and previous window both lie inside
             the episode (no padding), e.g. for the toy task whose episodes are long enough.
     """
@@ -50,6 +54,8 @@ class WindowDataset:
         target_pos: np.ndarray | None = None,
         ee_pos: np.ndarray | None = None,
         full_windows_only: bool = False,
+        occluded: np.ndarray | None = None,
+        augment=None,
     ) -> None:
         action = np.asarray(action, dtype=np.float32)
         ends = np.asarray(episode_ends, dtype=np.int64)
@@ -74,6 +80,7 @@ class WindowDataset:
             ("image", image),
             ("target_pos", target_pos),
             ("ee_pos", ee_pos),
+            ("occluded", occluded),
         ):
             if arr is not None and len(arr) != n:
                 raise DatasetError(f"`{name}` has {len(arr)} rows but `action` has {n}.")
@@ -101,6 +108,12 @@ class WindowDataset:
         self.ee_pos = (
             None if ee_pos is None else torch.from_numpy(np.asarray(ee_pos, dtype=np.float32))
         )
+        self.occluded = (
+            None
+            if occluded is None
+            else torch.from_numpy(np.asarray(occluded).astype(bool).reshape(-1))
+        )
+        self.augment = augment
         self.episode_ends = ends
         starts = np.concatenate([[0], ends[:-1]])
         self.episode_of_step = torch.from_numpy(np.repeat(np.arange(len(ends)), ends - starts))
@@ -145,6 +158,10 @@ class WindowDataset:
             out["target_pos"] = self.target_pos[t]
         if self.ee_pos is not None:
             out["ee_pos"] = self.ee_pos[t]
+        if self.occluded is not None:
+            out["occluded"] = self.occluded[t]
+        if self.augment is not None:
+            out = self.augment(out)
         return out
 
     def iter_batches(

@@ -8,22 +8,58 @@ the copy (`trainable_parameters` holds nothing else, and the base's `requires_gr
 
 At an episode's first step there is no previous window yet: the first window then comes from
 the base policy alone, as in the original implementation (`sample(prev_action=None)`).
+
+Blind training (`DiffControlOptions.blind_transition_prob`, this project's addition; see
+docs/baselines.md): while the transition model trains, a fraction of each batch sees the
+blocked view (a recorded frame of the camera occluder) in place of its own frame. For those
+windows the frozen base reads an image that says nothing, and the only thing left that knows
+where the scoop was going is the previous window, so the transition model learns to carry the
+task on from it: the "internal action transition that maintains a stateful behaviour" of the
+paper, made to hold when the camera is blocked. 0 (the default, and what checkpoints made
+before the option read as) trains as the paper does.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
+from policy.augment import blind_rows
 from policy.config import PolicyConfig
 from policy.controlnet import ControlNet1D
-from policy.diffusion_policy import DiffusionPolicy
+from policy.diffusion_policy import DiffusionOptions, DiffusionPolicy
+from policy.errors import ConfigError
 from policy.unet import ControlResiduals
+
+
+@dataclass
+class DiffControlOptions(DiffusionOptions):
+    """Diffusion Policy's settings plus Diff-Control's own.
+
+    Attributes:
+        blind_transition_prob: chance that a window, while the transition model trains, gets
+            the blocked view (a frame the batch holds with ``occluded`` True) in place of its
+            own frame. 0 is the paper's training; batches without a blocked frame are left as
+            they are.
+    """
+
+    blind_transition_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 <= self.blind_transition_prob < 1.0:
+            raise ConfigError(
+                "`blind_transition_prob` should be in [0, 1). "
+                f"Got blind_transition_prob={self.blind_transition_prob}."
+            )
 
 
 class DiffControlPolicy(DiffusionPolicy):
     """Base diffusion policy + transition model; see the module docstring."""
 
     uses_history = True
+    options_class = DiffControlOptions
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__(config)
@@ -31,12 +67,16 @@ class DiffControlPolicy(DiffusionPolicy):
         self.freeze_base()
 
     @classmethod
-    def from_base(cls, base: DiffusionPolicy) -> DiffControlPolicy:
+    def from_base(cls, base: DiffusionPolicy, **options) -> DiffControlPolicy:
         """Diff-Control for a trained base: its weights, statistics and a fresh copy of them.
 
+        `options` are `DiffControlOptions` fields of its own (e.g. blind_transition_prob).
         The result predicts exactly the base's noise until the transition model is trained.
         """
-        cfg = PolicyConfig.from_dict({**base.config.to_dict(), "method": "diff_control"})
+        data = base.config.to_dict()
+        data["method"] = "diff_control"
+        data["method_options"] = {**data["method_options"], **options}
+        cfg = PolicyConfig.from_dict(data)
         policy = cls(cfg)
         missing, unexpected = policy.load_state_dict(base.state_dict(), strict=False)
         assert not unexpected and all(k.startswith("transition.") for k in missing)
@@ -54,6 +94,11 @@ class DiffControlPolicy(DiffusionPolicy):
 
     def trainable_parameters(self) -> list[torch.nn.Parameter]:
         return list(self.transition.parameters())
+
+    def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        if self.training:
+            batch = blind_rows(batch, self.options.blind_transition_prob)
+        return super().compute_loss(batch)
 
     def control(
         self,
