@@ -38,6 +38,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--episodes", type=int, default=200, help="cosine only: trajectories to generate"
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the checkpoint in a non-empty --out that is not this run's, or restart a "
+        "run there from step 0 instead of resuming it",
+    )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--half", action="store_true", help="store float16 weights (half the size)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -50,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from policy.checkpoint import load_checkpoint
     from policy.diff_control import DiffControlPolicy
     from policy.registry import build_policy
-    from policy.train import distributed_context, resolve_device, train
+    from policy.train import distributed_context, resolve_device, seed_everything, train
 
     if args.task != "cosine" and not args.data:
         raise CliError(
@@ -68,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     rank, _ = distributed_context(device)
     out = Path(args.out)
     train_cfg = _train_config(args)
+    seed_everything(args.seed)  # before any policy is built: its initial weights too
     config, dataset = build_dataset(
         args.task, args.method, args.data, episodes=args.episodes, seed=args.seed
     )
@@ -97,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
                 out / "base",
                 device,
                 progress=not args.no_progress,
+                overwrite=args.overwrite,
                 extra_meta=data_meta,
             )
         from app.presets import transition_options
@@ -111,7 +119,14 @@ def run(args: argparse.Namespace) -> int:
         policy = fit(build_policy(config))
         meta = dict(data_meta)
     summary = train(
-        policy, dataset, train_cfg, out, device, progress=not args.no_progress, extra_meta=meta
+        policy,
+        dataset,
+        train_cfg,
+        out,
+        device,
+        progress=not args.no_progress,
+        extra_meta=meta,
+        overwrite=args.overwrite,
     )
     _say(rank, f"done: {summary['step']} steps, loss {summary['loss']:.4f}, checkpoint {out}")
     return 0

@@ -4,7 +4,10 @@ One loop serves all five methods: it optimises `policy.trainable_parameters()` (
 Diff-Control's stage two, only the transition model) on `policy(batch)`, the method's loss.
 Every `checkpoint_every` steps it writes the inference checkpoint (EMA weights) and a
 `training_state.pt` beside it with everything needed to resume: raw weights, optimiser, LR
-schedule, EMA and step. Rerunning the same command after an interruption continues from there.
+schedule, EMA and step. Rerunning the same command after an interruption continues from there;
+a resume with another dataset or another optimisation setting is refused (the state file
+records both), and so is an output directory that holds anything but this run's files, unless
+`overwrite` says to start over.
 
 Under `torchrun` (several processes) the policy is wrapped in DistributedDataParallel (gloo on
 the CPU, NCCL on a GPU), each process takes its share of every epoch, and process 0 alone
@@ -25,11 +28,27 @@ from diffusers.training_utils import EMAModel
 from tqdm.auto import tqdm
 
 from policy.base import Policy
-from policy.checkpoint import LOG_FILE, save_checkpoint
+from policy.checkpoint import CONFIG_FILE, LOG_FILE, WEIGHTS_FILE, save_checkpoint
 from policy.dataset import WindowDataset
 from policy.errors import CheckpointError, ConfigError
 
 STATE_FILE = "training_state.pt"
+# What training writes into its output directory; anything else there is someone else's.
+# ("base" is Diff-Control's stage one, trained into OUT/base before stage two into OUT.)
+OWN_FILES = (STATE_FILE, LOG_FILE, CONFIG_FILE, WEIGHTS_FILE)
+OWN_ENTRIES = {"base", LOG_FILE, *(name + ".tmp" for name in OWN_FILES)}
+# TrainConfig fields a resumed run must share with the run it continues; the others (how
+# often to log and checkpoint, how the weights are stored) do not change the result.
+RESUME_FIELDS = (
+    "steps",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "warmup_steps",
+    "ema_power",
+    "grad_clip",
+    "seed",
+)
 
 
 @dataclass
@@ -72,6 +91,38 @@ class TrainConfig:
             raise ConfigError(f"`lr` should be positive. Got lr={self.lr}.")
 
 
+def seed_everything(seed: int) -> None:
+    """Seed torch's global generator; call it before building a policy, so that its initial
+    weights, and so the whole run, follow from the seed."""
+    torch.manual_seed(seed)
+
+
+def prepare_out_dir(out_dir: Path, overwrite: bool = False) -> None:
+    """Refuse an output directory that is not this run's; with `overwrite`, start over.
+
+    A directory is this run's if it is empty or missing, holds a resume file, or holds only
+    what an interrupted run leaves before its first checkpoint (the log, temporary files,
+    Diff-Control's base/).
+    """
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"--out {out_dir} is a file; a checkpoint is a directory.")
+    if overwrite:
+        for name in OWN_FILES:
+            (out_dir / name).unlink(missing_ok=True)
+        return
+    if not out_dir.is_dir() or (out_dir / STATE_FILE).exists():
+        return
+    foreign = sorted(p.name for p in out_dir.iterdir() if p.name not in OWN_ENTRIES)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (
+            f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+        )
+        raise ConfigError(
+            f"--out {out_dir} already holds {shown} but no {STATE_FILE}, so it is not a run "
+            "to resume; choose an empty directory or pass --overwrite to replace its checkpoint."
+        )
+
+
 def resolve_device(name: str) -> torch.device:
     """'cpu', 'cuda' or 'cuda:N', checked against what this machine has."""
     if name.startswith("cuda") and not torch.cuda.is_available():
@@ -103,14 +154,22 @@ def train(
     device: str | torch.device = "cpu",
     progress: bool = True,
     extra_meta: dict | None = None,
+    overwrite: bool = False,
 ) -> dict:
     """Train `policy` in place; resumes from `out_dir/training_state.pt` if it exists.
+
+    `out_dir` must be empty, missing or this run's (see `prepare_out_dir`); `overwrite`
+    deletes its checkpoint, log and resume file first and trains from the start.
 
     Returns a summary: final step, last logged loss, seconds spent in this call.
     """
     out_dir = Path(out_dir)
     device = torch.device(device)
     rank, world = distributed_context(device)
+    if rank == 0:
+        prepare_out_dir(out_dir, overwrite)
+    if world > 1:
+        torch.distributed.barrier()
     torch.manual_seed(config.seed + rank)
     policy.to(device).train()
     params = list(policy.trainable_parameters())
@@ -131,7 +190,7 @@ def train(
     step = 0
     state_path = out_dir / STATE_FILE
     if state_path.exists():
-        step = _resume(state_path, policy, optimizer, schedule, ema, config)
+        step = _resume(state_path, policy, optimizer, schedule, ema, config, dataset)
     model: torch.nn.Module = policy
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(policy)
@@ -152,64 +211,68 @@ def train(
         dynamic_ncols=True,
     )
     running = None
-    while step < config.steps:
-        epoch, done_in_epoch = divmod(step, steps_per_epoch)
-        batches = dataset.iter_batches(config.batch_size, epoch, config.seed, rank, world)
-        # A resumed run skips the batches its epoch had already used, so it replays exactly
-        # what an uninterrupted run would have done.
-        for _ in range(done_in_epoch):
-            next(batches, None)
-        for batch in batches:
-            if step >= config.steps:
-                break
-            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            loss = model(batch)
-            if not torch.isfinite(loss):
-                raise ConfigError(f"The loss became {loss.item()} at step {step}; lower --lr.")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if config.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-            optimizer.step()
-            schedule.step()
-            if ema is not None:
-                ema.step(params)
-            step += 1
-            value = loss.item()
-            running = value if running is None else 0.95 * running + 0.05 * value
-            bar.update(1)
-            bar.set_postfix(loss=f"{running:.4f}", lr=f"{schedule.get_last_lr()[0]:.1e}")
-            if rank == 0 and (step % config.log_every == 0 or step == config.steps):
-                last_loss = running
-                with log_path.open("a") as f:
-                    f.write(
-                        json.dumps(
-                            {
-                                "step": step,
-                                "loss": round(running, 6),
-                                "lr": schedule.get_last_lr()[0],
-                                "elapsed_s": round(time.time() - started, 2),
-                            }
+    # Closing the bar on an interruption too ends its line, so the message that follows
+    # starts on a line of its own.
+    try:
+        while step < config.steps:
+            epoch, done_in_epoch = divmod(step, steps_per_epoch)
+            batches = dataset.iter_batches(config.batch_size, epoch, config.seed, rank, world)
+            # A resumed run skips the batches its epoch had already used, so it replays exactly
+            # what an uninterrupted run would have done.
+            for _ in range(done_in_epoch):
+                next(batches, None)
+            for batch in batches:
+                if step >= config.steps:
+                    break
+                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+                loss = model(batch)
+                if not torch.isfinite(loss):
+                    raise ConfigError(f"The loss became {loss.item()} at step {step}; lower --lr.")
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if config.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+                optimizer.step()
+                schedule.step()
+                if ema is not None:
+                    ema.step(params)
+                step += 1
+                value = loss.item()
+                running = value if running is None else 0.95 * running + 0.05 * value
+                bar.update(1)
+                bar.set_postfix(loss=f"{running:.4f}", lr=f"{schedule.get_last_lr()[0]:.1e}")
+                if rank == 0 and (step % config.log_every == 0 or step == config.steps):
+                    last_loss = running
+                    with log_path.open("a") as f:
+                        f.write(
+                            json.dumps(
+                                {
+                                    "step": step,
+                                    "loss": round(running, 6),
+                                    "lr": schedule.get_last_lr()[0],
+                                    "elapsed_s": round(time.time() - started, 2),
+                                }
+                            )
+                            + "\n"
                         )
-                        + "\n"
-                    )
-            if step % config.checkpoint_every == 0 or step == config.steps:
-                if rank == 0:
-                    _save(
-                        out_dir,
-                        policy,
-                        optimizer,
-                        schedule,
-                        ema,
-                        params,
-                        step,
-                        dataset,
-                        config,
-                        meta,
-                    )
-                if world > 1:
-                    torch.distributed.barrier()
-    bar.close()
+                if step % config.checkpoint_every == 0 or step == config.steps:
+                    if rank == 0:
+                        _save(
+                            out_dir,
+                            policy,
+                            optimizer,
+                            schedule,
+                            ema,
+                            params,
+                            step,
+                            dataset,
+                            config,
+                            meta,
+                        )
+                    if world > 1:
+                        torch.distributed.barrier()
+    finally:
+        bar.close()
     if ema is not None:
         ema.copy_to(params)  # leave the policy holding the weights used for inference
     policy.eval()
@@ -225,6 +288,8 @@ def _save(out_dir, policy, optimizer, schedule, ema, params, step, dataset, conf
         "schedule": schedule.state_dict(),
         "ema": ema.state_dict() if ema is not None else None,
         "rng": torch.get_rng_state(),
+        "train_config": {k: getattr(config, k) for k in RESUME_FIELDS},
+        "dataset_fingerprint": dataset.fingerprint,
     }
     tmp = out_dir / (STATE_FILE + ".tmp")
     torch.save(state, tmp)
@@ -246,7 +311,7 @@ def _save(out_dir, policy, optimizer, schedule, ema, params, step, dataset, conf
     os.replace(tmp, out_dir / STATE_FILE)
 
 
-def _resume(path: Path, policy, optimizer, schedule, ema, config: TrainConfig) -> int:
+def _resume(path: Path, policy, optimizer, schedule, ema, config: TrainConfig, dataset) -> int:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
@@ -256,6 +321,24 @@ def _resume(path: Path, policy, optimizer, schedule, ema, config: TrainConfig) -
     if state.get("policy_config") != policy.config.to_dict():
         raise CheckpointError(
             f"{path} belongs to a run with another policy config; use a new --out or delete it."
+        )
+    # (State files written before these were recorded resume unchecked.)
+    fingerprint = state.get("dataset_fingerprint")
+    if fingerprint is not None and fingerprint != dataset.fingerprint:
+        raise CheckpointError(
+            f"{path} belongs to a run on another dataset (fingerprint {fingerprint}, this one "
+            f"{dataset.fingerprint}); use a new --out, or --overwrite to start over."
+        )
+    recorded = state.get("train_config") or {}
+    changed = [
+        f"{key} {recorded[key]} -> {getattr(config, key)}"
+        for key in RESUME_FIELDS
+        if key in recorded and recorded[key] != getattr(config, key)
+    ]
+    if changed:
+        raise CheckpointError(
+            f"{path} belongs to a run with other training settings ({', '.join(changed)}); "
+            "resume with the same settings, use a new --out, or --overwrite to start over."
         )
     policy.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])

@@ -130,3 +130,132 @@ def test_ddp_with_two_gloo_processes_trains_and_writes_one_checkpoint(tmp_path):
     assert meta["world_size"] == 2 and meta["training_steps"] == 6
     lines = (tmp_path / "ddp" / "train_log.jsonl").read_text().splitlines()
     assert json.loads(lines[-1])["step"] == 6 and len(lines) == len(set(lines))
+
+
+def test_an_out_directory_that_is_not_this_runs_is_refused_unless_overwrite(tmp_path):
+    from policy.errors import ConfigError
+
+    ds = toy_dataset()
+    out = tmp_path / "someone_elses"
+    out.mkdir()
+    (out / "config.json").write_text('{"mine": true}\n')
+    (out / "notes.txt").write_text("keep me\n")
+    with pytest.raises(ConfigError, match="not a run to resume.*--overwrite"):
+        train(tiny_policy(), ds, TrainConfig(**{**CFG, "steps": 2}), out, progress=False)
+    assert (out / "config.json").read_text() == '{"mine": true}\n'
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "notes.txt"]
+
+    train(
+        tiny_policy(), ds, TrainConfig(**{**CFG, "steps": 2}), out, progress=False, overwrite=True
+    )
+    assert load_checkpoint(out).checkpoint_meta["training_steps"] == 2
+    assert (out / "notes.txt").read_text() == "keep me\n"
+
+
+def test_an_unfinished_run_before_its_first_checkpoint_is_still_this_runs(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "train_log.jsonl").write_text('{"step": 5, "loss": 1.0}\n')
+    (out / "base").mkdir()
+    summary = train(
+        tiny_policy(), toy_dataset(), TrainConfig(**{**CFG, "steps": 2}), out, progress=False
+    )
+    assert summary["step"] == 2
+
+
+@pytest.mark.parametrize(
+    "change, expected",
+    [
+        ({"lr": 0.5}, r"lr 0.001 -> 0.5"),
+        ({"batch_size": 4}, r"batch_size 16 -> 4"),
+        ({"steps": 40}, r"steps 20 -> 40"),
+        ({"seed": 3}, r"seed 0 -> 3"),
+    ],
+)
+def test_resuming_with_other_training_settings_is_refused(tmp_path, change, expected):
+    from policy.errors import CheckpointError
+
+    ds = toy_dataset()
+    train(tiny_policy(), ds, TrainConfig(**CFG), tmp_path / "run", progress=False)
+    with pytest.raises(CheckpointError, match=f"other training settings \\({expected}\\)"):
+        train(tiny_policy(), ds, TrainConfig(**{**CFG, **change}), tmp_path / "run", progress=False)
+    # what only changes how often it logs or how the weights are stored still resumes
+    train(
+        tiny_policy(),
+        ds,
+        TrainConfig(**{**CFG, "log_every": 7, "half_weights": True}),
+        tmp_path / "run",
+        progress=False,
+    )
+
+
+def test_resuming_on_another_dataset_is_refused(tmp_path):
+    from policy.errors import CheckpointError
+
+    train(tiny_policy(), toy_dataset(), TrainConfig(**CFG), tmp_path / "run", progress=False)
+    arrays = cosine.episodes(4, seed=1)
+    other = WindowDataset(
+        arrays["action"],
+        arrays["episode_ends"],
+        8,
+        4,
+        state=arrays["state"],
+        full_windows_only=True,
+    )
+    with pytest.raises(CheckpointError, match="another dataset"):
+        train(tiny_policy(), other, TrainConfig(**CFG), tmp_path / "run", progress=False)
+
+
+def _cli_train(out, *extra):
+    from app.cli import main
+
+    return main(
+        [
+            "train",
+            "--task",
+            "cosine",
+            "--method",
+            "diffusion_policy",
+            "--out",
+            str(out),
+            "--steps",
+            "3",
+            "--batch-size",
+            "16",
+            "--episodes",
+            "8",
+            "--no-progress",
+            *extra,
+        ]
+    )
+
+
+def test_train_seed_makes_two_runs_bit_identical(tmp_path):
+    from safetensors.torch import load_file
+
+    torch.manual_seed(12345)  # whatever ran before must not matter
+    assert _cli_train(tmp_path / "a") == 0
+    torch.rand(7)  # nor what ran in between
+    assert _cli_train(tmp_path / "b") == 0
+    a = load_file(str(tmp_path / "a" / "model.safetensors"))
+    b = load_file(str(tmp_path / "b" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    assert _cli_train(tmp_path / "c", "--seed", "1") == 0
+    c = load_file(str(tmp_path / "c" / "model.safetensors"))
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
+def test_train_cli_refuses_a_shipped_checkpoint_copy_in_one_line(tmp_path, capsys):
+    import shutil
+
+    from policy.checkpoint import read_checkpoint_config
+
+    copy = tmp_path / "copy"
+    shutil.copytree("assets/checkpoints/cosine/diffusion_policy", copy)
+    steps = read_checkpoint_config(copy)["training_steps"]
+    assert _cli_train(copy) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--overwrite" in err, err
+    assert read_checkpoint_config(copy)["training_steps"] == steps
