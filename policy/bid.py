@@ -245,3 +245,24 @@ class BidPolicy(Policy):
             order = kept
         self.last_decision = BidDecision(candidates, weak, order, kept, backward, score)
         return candidates[rows, order[:, :num_samples]]
+
+
+def load_bid(
+    checkpoint,
+    weak_checkpoint=None,
+    options: BidOptions | None = None,
+    task: str | None = None,
+    device: str | torch.device = "cpu",
+) -> BidPolicy:
+    """BID around a trained Diffusion Policy checkpoint directory, with the weak model from
+    `weak_checkpoint` (an earlier checkpoint of the same run) or none.
+
+    Raises policy.errors.CheckpointError with the reason when either cannot be loaded.
+    """
+    from policy.checkpoint import load_checkpoint
+
+    strong = load_checkpoint(checkpoint, method="diffusion_policy", task=task, device=device)
+    weak = None
+    if weak_checkpoint is not None:
+        weak = load_checkpoint(weak_checkpoint, method="diffusion_policy", task=task, device=device)
+    return BidPolicy(strong, weak, options).to(device).eval()

@@ -175,3 +175,20 @@ def test_impossible_options_are_refused_with_the_field_named(options, match):
 def test_a_weak_model_of_another_shape_is_refused():
     with pytest.raises(ConfigError, match="window"):
         BidPolicy(tiny_policy(seed=1), tiny_policy(seed=2, window=16, horizon=8))
+
+
+def test_bid_loads_from_diffusion_policy_checkpoints_and_names_a_wrong_one(tmp_path):
+    from policy.bid import load_bid
+    from policy.checkpoint import save_checkpoint
+    from policy.diff_control import DiffControlPolicy
+    from policy.errors import CheckpointError
+
+    save_checkpoint(tmp_path / "late", tiny_policy(seed=1), training_steps=100)
+    save_checkpoint(tmp_path / "early", tiny_policy(seed=2), training_steps=20)
+    save_checkpoint(tmp_path / "dc", DiffControlPolicy.from_base(tiny_policy(seed=1)))
+    policy = load_bid(tmp_path / "late", tmp_path / "early", BidOptions(candidates=4, keep=2))
+    assert policy.weak.checkpoint_meta["training_steps"] == 20
+    windows = policy.sample({"state": torch.zeros(1, 1)}, prev_action=torch.zeros(1, W, 1))
+    assert windows.shape == (1, 1, W, 1)
+    with pytest.raises(CheckpointError, match="diff_control"):
+        load_bid(tmp_path / "late", tmp_path / "dc")
