@@ -85,7 +85,7 @@ class DuckExpert(_Expert):
         env = self.env
         drawn = DUCK_STRATEGIES[int(rng.integers(2))]
         side = {"left": -1.0, "right": 1.0}[self.forced or drawn]
-        side_angle = side * rng.uniform(1.1, 1.4)
+        side_angle = side * rng.uniform(1.25, 1.5)
         self.approach_height = rng.uniform(0.05, 0.08)  # bowl floor above the surface
         self.standoff = LADLE_RADIUS + rng.uniform(0.05, 0.07)
         self.depth = rng.uniform(0.066, 0.078)  # bowl floor below the surface
