@@ -24,6 +24,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--image-size", type=int, default=96, help="camera image side in pixels (96; 224)"
     )
+    parser.add_argument(
+        "--occlusion-fraction",
+        type=float,
+        default=None,
+        help="share of episodes in which the occluder blocks the camera from a random step "
+        "(5-40) for 10 steps or more while the expert acts on the true state; recorded per "
+        "frame in data/occluded (default: 0.5 duck, 0 drum)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -42,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--episodes must be at least 1, got {episodes}.")
     if not 16 <= args.image_size <= 480:
         raise CliError(f"--image-size must be between 16 and 480, got {args.image_size}.")
+    fraction = args.occlusion_fraction
+    if fraction is not None and not 0.0 <= fraction <= 1.0:
+        raise CliError(f"--occlusion-fraction must be between 0 and 1, got {fraction}.")
     result = collect(
         args.task,
         episodes,
@@ -49,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         image_size=args.image_size,
         progress=not args.no_progress,
+        occlusion_fraction=args.occlusion_fraction,
     )
     skipped = f", {len(result.skipped_seeds)} failed seeds skipped" if result.skipped_seeds else ""
     print(

@@ -4,15 +4,24 @@
     data/action       (N, 7) float32       the command issued at that step
     data/ee_pose      (N, 7) float32       the end-effector pose observed at that step
     data/target_pos   (N, 3) float32       duck centre / drum-head centre
+    data/occluded     (N,) uint8           1 where the occluder board blocked the image
     meta/episode_ends (E,) int64           row index one past each episode's last step
     meta/instruction  (E,) str             the episode's instruction
     meta/seed         (E,) int64           the env seed that reproduces the episode
+    meta/strategy     (E,) str             the expert's way of doing it ("left"/"right"; "")
     attrs: task, image_size, format
 
 Rows are concatenated over episodes. An episode is written data first, then its
 instruction and seed, and `meta/episode_ends` last: a collection interrupted at any moment
 leaves whole episodes behind, and resuming truncates whatever lies beyond the last recorded
-episode end.
+episode end. A dataset written before `data/occluded` and `meta/strategy` existed gains them
+on resume (zeros and "": nothing was occluded then); readers that do not ask for them never
+see them.
+
+Occlusion (`occlusion_fraction`): that share of the episodes, drawn per seed, has the
+occluder board in front of the camera from a control step between `OCCLUSION_START` to a
+length of at least `OCCLUSION_MIN_STEPS` (often to the end), while the expert goes on acting
+on the true state; the policies learn to carry on through a blocked view.
 """
 
 from __future__ import annotations
@@ -30,6 +39,12 @@ from scenes.errors import DatasetError
 
 FORMAT = "diffcontrol-replay-v1"
 DATA_KEYS = {"action": 7, "ee_pose": 7, "target_pos": 3}
+FRAME_KEYS = ("image", *DATA_KEYS, "occluded")  # every per-step array under data/
+META_KEYS = ("instruction", "seed", "strategy")  # per-episode arrays, before episode_ends
+# The share of episodes recorded with the occluder for a while, when collect is not told.
+DEFAULT_OCCLUSION_FRACTION = {"duck": 0.5, "drum": 0.0}
+OCCLUSION_START = (5, 40)  # the board comes at a control step in this range (inclusive)
+OCCLUSION_MIN_STEPS = 10
 # A demonstration that fails (rare) is skipped and the next seed is tried, up to this many
 # failures in a row before the collection gives up.
 MAX_FAILURES_IN_A_ROW = 20
@@ -120,23 +135,38 @@ def open_for_writing(path: str | Path, task: str, image_size: int) -> zarr.Group
     )
     for key, dim in DATA_KEYS.items():
         group.create_array(f"data/{key}", shape=(0, dim), dtype="float32", chunks=(4096, dim))
+    group.create_array("data/occluded", shape=(0,), dtype="uint8", chunks=(4096,))
     group.create_array("meta/instruction", shape=(0,), dtype=str, chunks=(1024,))
     group.create_array("meta/seed", shape=(0,), dtype="int64", chunks=(1024,))
+    group.create_array("meta/strategy", shape=(0,), dtype=str, chunks=(1024,))
     group.create_array("meta/episode_ends", shape=(0,), dtype="int64", chunks=(1024,))
     return group
 
 
+def _add_missing_keys(group: zarr.Group, rows: int, count: int) -> None:
+    """Give a dataset from before `data/occluded` / `meta/strategy` those arrays."""
+    if "data/occluded" not in group:
+        arr = group.create_array("data/occluded", shape=(rows,), dtype="uint8", chunks=(4096,))
+        if rows:
+            arr[:] = np.zeros(rows, np.uint8)
+    if "meta/strategy" not in group:
+        arr = group.create_array("meta/strategy", shape=(count,), dtype=str, chunks=(1024,))
+        if count:
+            arr[:] = np.array([""] * count)
+
+
 def _truncate_to_whole_episodes(group: zarr.Group) -> None:
     ends_arr = group["meta/episode_ends"]
-    rows = min(group[f"data/{k}"].shape[0] for k in ("image", *DATA_KEYS))
+    rows = min(group[f"data/{k}"].shape[0] for k in FRAME_KEYS if f"data/{k}" in group)
     ends = ends_arr[:]
     count = _valid_episode_count(ends, rows)
     rows = int(ends[count - 1]) if count else 0
-    for key in ("image", *DATA_KEYS):
+    _add_missing_keys(group, rows, count)
+    for key in FRAME_KEYS:
         arr = group[f"data/{key}"]
         if arr.shape[0] != rows:
             arr.resize((rows, *arr.shape[1:]))
-    for key in ("instruction", "seed", "episode_ends"):
+    for key in (*META_KEYS, "episode_ends"):
         arr = group[f"meta/{key}"]
         if arr.shape[0] != count:
             arr.resize((count,))
@@ -144,19 +174,22 @@ def _truncate_to_whole_episodes(group: zarr.Group) -> None:
 
 def append_episode(group: zarr.Group, episode: dict[str, Any]) -> None:
     """Append one episode: `image` (T, H, W, 3), `action`/`ee_pose` (T, 7), `target_pos`
-    (T, 3), `instruction` (str), `seed` (int). `meta/episode_ends` is written last."""
+    (T, 3), optionally `occluded` (T,) (default: none) and `strategy` (str, default ""),
+    `instruction` (str), `seed` (int). `meta/episode_ends` is written last."""
     ends = group["meta/episode_ends"]
     start = int(ends[-1]) if ends.shape[0] else 0
     steps = len(episode["action"])
-    for key in ("image", *DATA_KEYS):
+    occluded = episode.get("occluded", np.zeros(steps, np.uint8))
+    for key in FRAME_KEYS:
         arr = group[f"data/{key}"]
-        values = np.asarray(episode[key])
+        values = np.asarray(occluded if key == "occluded" else episode[key])
         arr.resize((start + steps, *arr.shape[1:]))
-        arr[start:] = values
+        arr[start:] = values.astype(arr.dtype)
     count = ends.shape[0]
     for key, value in (
         ("instruction", np.array([episode["instruction"]])),
         ("seed", np.array([episode["seed"]], dtype=np.int64)),
+        ("strategy", np.array([episode.get("strategy", "")])),
     ):
         arr = group[f"meta/{key}"]
         arr.resize((count + 1,))
@@ -165,22 +198,52 @@ def append_episode(group: zarr.Group, episode: dict[str, Any]) -> None:
     ends[count:] = np.array([start + steps], dtype=np.int64)
 
 
-def record_episode(env: Any, policy: Callable, seed: int) -> tuple[dict[str, Any], dict]:
-    """Run one expert episode from `env.reset(seed=seed)`; returns (episode arrays, last info)."""
-    obs, info = env.reset(seed=seed)
-    frames: dict[str, list] = {"image": [], "action": [], "ee_pose": [], "target_pos": []}
-    while True:
-        action = policy(obs, info)
-        frames["image"].append(obs["image"])
-        frames["ee_pose"].append(obs["ee_pose"])
-        frames["target_pos"].append(info["target_pos"])
-        frames["action"].append(action)
-        obs, _, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
-            break
+def occlusion_interval(seed: int, fraction: float, max_steps: int) -> tuple[int, int] | None:
+    """The control steps [start, end) during which episode `seed` has its view blocked, or
+    None; drawn from the seed alone, so the same seed is occluded the same way whatever the
+    order of collection. `end` may lie past the episode's end (blocked to the end)."""
+    rng = np.random.default_rng([seed, 10])  # 10: the perturbation issue; not the env's rng
+    if rng.random() >= fraction:
+        return None
+    start = int(rng.integers(OCCLUSION_START[0], OCCLUSION_START[1] + 1))
+    return start, start + int(rng.integers(OCCLUSION_MIN_STEPS, max_steps - start + 1))
+
+
+def record_episode(
+    env: Any, policy: Callable, seed: int, occlusion: tuple[int, int] | None = None
+) -> tuple[dict[str, Any], dict]:
+    """Run one expert episode from `env.reset(seed=seed)`; returns (episode arrays, last info).
+
+    `occlusion` (start, end): the image observed at steps start..end-1 is rendered with the
+    occluder in front of the camera; the expert acts on the true state all the same. The
+    board is parked again when the episode ends.
+    """
+    blocked = (lambda t: occlusion[0] <= t < occlusion[1]) if occlusion else (lambda t: False)
+    unwrapped = env.unwrapped
+    unwrapped.set_occluded(blocked(0))  # the occluder survives reset: the frame of step 0
+    frames: dict[str, list] = {k: [] for k in FRAME_KEYS}
+    try:
+        obs, info = env.reset(seed=seed)
+        step = 0
+        while True:
+            action = policy(obs, info)
+            frames["image"].append(obs["image"])
+            frames["occluded"].append(unwrapped.occluded)
+            frames["ee_pose"].append(obs["ee_pose"])
+            frames["target_pos"].append(info["target_pos"])
+            frames["action"].append(action)
+            step += 1
+            unwrapped.set_occluded(blocked(step))  # the step renders the next frame
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+    finally:
+        unwrapped.set_occluded(False)
     episode = {k: np.stack(v) for k, v in frames.items()}
-    episode["instruction"] = env.unwrapped.instruction
+    episode["occluded"] = episode["occluded"].astype(np.uint8)
+    episode["instruction"] = unwrapped.instruction
     episode["seed"] = seed
+    episode["strategy"] = policy.strategy
     return episode, info
 
 
@@ -192,17 +255,26 @@ def collect(
     image_size: int = 96,
     progress: bool = True,
     on_episode: Callable[[int], None] | None = None,
+    occlusion_fraction: float | None = None,
 ) -> CollectResult:
     """Record successful expert demonstrations until the dataset holds `episodes` of them.
 
     Seeds are tried in order from `seed`; a resumed collection continues after the last
     recorded seed. `on_episode(count)` is called after each episode is stored.
+    `occlusion_fraction`: the share of episodes with the view blocked for a while (see
+    `occlusion_interval`; default `DEFAULT_OCCLUSION_FRACTION[task]`).
     """
     from scenes import expert, make
 
-    task_config(task)  # rejects unknown tasks before touching the disk
+    config = task_config(task)  # rejects unknown tasks before touching the disk
     if episodes < 1:
         raise DatasetError(f"--episodes must be at least 1, got {episodes}.")
+    if occlusion_fraction is None:
+        occlusion_fraction = DEFAULT_OCCLUSION_FRACTION[task]
+    if not 0.0 <= occlusion_fraction <= 1.0:
+        raise DatasetError(
+            f"--occlusion-fraction must be between 0 and 1, got {occlusion_fraction}."
+        )
     group = open_for_writing(out, task, image_size)
     done = group["meta/episode_ends"].shape[0]
     next_seed = int(group["meta/seed"][-1]) + 1 if done else seed
@@ -218,7 +290,8 @@ def collect(
     failures = 0
     try:
         while done < episodes:
-            episode, info = record_episode(env, policy, next_seed)
+            occlusion = occlusion_interval(next_seed, occlusion_fraction, config.max_episode_steps)
+            episode, info = record_episode(env, policy, next_seed, occlusion)
             if info["success"]:
                 append_episode(group, episode)
                 done += 1
