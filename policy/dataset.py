@@ -185,6 +185,9 @@ def _fingerprint(action: np.ndarray, ends: np.ndarray) -> str:
 
 
 REQUIRED_KEYS = ("data/action", "meta/episode_ends")
+# Arrays whose chunks may legitimately be absent: zarr stores no chunk that holds only the
+# fill value (0), as a chunk of `occluded` flags of an unoccluded stretch does.
+MAY_BE_ALL_FILL = ("occluded",)
 
 
 def load_replay_buffer(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
@@ -192,7 +195,8 @@ def load_replay_buffer(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str
 
     Returns `action`, `episode_ends` and each of `keys` found under `data/` (e.g. "image",
     "ee_pose", "target_pos"), plus per-episode `instruction` and `seed` if present, and the
-    root attributes under `attrs`. Missing, empty or inconsistent stores raise DatasetError.
+    root attributes under `attrs`. Missing, empty or inconsistent stores raise DatasetError,
+    and so do damaged ones, which zarr would read back as zeros (see `check_integrity`).
     """
     import zarr
 
@@ -216,6 +220,9 @@ def load_replay_buffer(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str
             if f"data/{key}" not in root:
                 raise DatasetError(f"The dataset at {path} has no 'data/{key}'.")
             out[key] = np.asarray(root[f"data/{key}"][:n])
+        for key in ("action", *keys):
+            if key not in MAY_BE_ALL_FILL:
+                _check_chunks(root[f"data/{key}"], n, f"{path}: 'data/{key}'")
         e = len(out["episode_ends"])
         for key in ("instruction", "seed"):
             if f"meta/{key}" in root:
@@ -232,4 +239,63 @@ def load_replay_buffer(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str
             raise DatasetError(
                 f"The dataset at {path} is truncated: 'data/{key}' has {len(out[key])} of {n} rows."
             )
+    check_integrity(out, str(path))
     return out
+
+
+def _check_chunks(array, rows: int, name: str) -> None:
+    """Every chunk holding rows [0, rows) of `array` must be stored (a deleted or lost chunk
+    reads back as the fill value, silently)."""
+    grid = [-(-size // chunk) for size, chunk in zip(array.shape, array.chunks, strict=True)]
+    per_row_block = int(np.prod(grid[1:], dtype=np.int64))
+    needed = -(-rows // array.chunks[0]) * per_row_block
+    present = array.nchunks_initialized
+    complete = present == array.nchunks if array.shape[0] == rows else present >= needed
+    if not complete:
+        raise DatasetError(
+            f"{name} is missing {max(needed - present, 1)} of its {needed} chunks "
+            "(deleted or not copied); collect it again."
+        )
+
+
+def _is_constant(value: np.ndarray, block: int = 256) -> bool:
+    """Whether every row equals the first; block by block, so that a real image array
+    answers after its first block without a full-size comparison."""
+    if value.ndim == 0 or len(value) < 2:
+        return False
+    for i in range(1, len(value), block):
+        if not np.array_equal(
+            value[i : i + block], np.broadcast_to(value[:1], value[i : i + block].shape)
+        ):
+            return False
+    return True
+
+
+def check_integrity(buf: dict, name: str = "The dataset") -> None:
+    """Refuse a replay buffer whose contents cannot be real demonstrations.
+
+    Episode ends must increase from above 0; every array must change somewhere; in every
+    episode of two or more steps the commanded position (the action's first three channels,
+    x y z) must move. An all-zero action written by lost chunks fails all of these.
+    """
+    ends = np.asarray(buf["episode_ends"])
+    if len(ends) == 0 or ends[0] <= 0 or np.any(np.diff(ends) <= 0):
+        raise DatasetError(f"{name}: meta/episode_ends is not increasing from above 0.")
+    for key, value in buf.items():
+        if key in ("episode_ends", "attrs", "instruction", "seed", *MAY_BE_ALL_FILL):
+            continue
+        if _is_constant(np.asarray(value)):
+            raise DatasetError(f"{name}: 'data/{key}' holds the same value in every row.")
+    action = np.asarray(buf["action"], dtype=np.float64)
+    if action.ndim != 2 or action.shape[1] < 3:
+        return
+    starts = np.concatenate([[0], ends[:-1]])
+    for episode, (start, end) in enumerate(zip(starts, ends, strict=True)):
+        if end - start < 2:
+            continue
+        rows = action[start:end, :3]
+        if np.any(rows.max(axis=0) == rows.min(axis=0)):
+            raise DatasetError(
+                f"{name}: in episode {episode} (rows {start}-{end - 1}) the commanded "
+                "position (action x, y, z) never moves in some axis; the data is damaged."
+            )

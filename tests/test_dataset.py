@@ -77,7 +77,7 @@ def test_a_zarr_replay_buffer_is_read(tmp_path):
 
     root = zarr.open_group(str(tmp_path / "d.zarr"), mode="w")
     root.create_array("data/action", data=np.arange(12, dtype=np.float32).reshape(6, 2))
-    root.create_array("data/ee_pose", data=np.zeros((6, 7), dtype=np.float32))
+    root.create_array("data/ee_pose", data=np.arange(42, dtype=np.float32).reshape(6, 7))
     root.create_array("meta/episode_ends", data=np.array([4, 6], dtype=np.int64))
     root.attrs["task"] = "drum"
     buf = load_replay_buffer(tmp_path / "d.zarr", keys=("ee_pose",))
@@ -85,6 +85,86 @@ def test_a_zarr_replay_buffer_is_read(tmp_path):
     assert buf["attrs"]["task"] == "drum"
     with pytest.raises(DatasetError, match="no 'data/image'"):
         load_replay_buffer(tmp_path / "d.zarr", keys=("image",))
+
+
+def replay_store(path, episodes=6, steps=40, chunk=64):
+    """A small replay buffer as `diffcontrol collect` writes it (chunked rows)."""
+    import zarr
+
+    rng = np.random.default_rng(0)
+    n = episodes * steps
+    root = zarr.open_group(str(path), mode="w")
+    action = np.cumsum(rng.normal(0, 0.01, size=(n, 7)), axis=0).astype(np.float32)
+    action[:, 6] = 0.0  # the gripper does not move in this task: a constant channel is fine
+    root.create_array("data/action", data=action, chunks=(chunk, 7))
+    root.create_array("data/ee_pose", data=action + 0.001, chunks=(chunk, 7))
+    root.create_array(
+        "data/image",
+        data=rng.integers(0, 255, (n, 8, 8, 3), dtype=np.uint8),
+        chunks=(chunk, 8, 8, 3),
+    )
+    root.create_array("data/occluded", data=np.zeros(n, dtype=np.uint8), chunks=(chunk,))
+    ends = np.arange(1, episodes + 1, dtype=np.int64) * steps
+    root.create_array("meta/episode_ends", data=ends)
+    root.attrs["task"] = "duck"
+    return path
+
+
+KEYS = ("image", "ee_pose", "occluded")
+
+
+def test_a_whole_store_passes_the_integrity_checks(tmp_path):
+    buf = load_replay_buffer(replay_store(tmp_path / "d.zarr"), keys=KEYS)
+    assert buf["action"].shape == (240, 7) and not buf["occluded"].any()
+
+
+@pytest.mark.parametrize("key", ["action", "image", "ee_pose"])
+def test_a_store_with_a_deleted_chunk_is_refused(tmp_path, key):
+    import shutil
+
+    path = replay_store(tmp_path / "d.zarr")
+    chunk = path / "data" / key / "c" / "1"
+    assert chunk.exists()
+    shutil.rmtree(chunk)
+    with pytest.raises(DatasetError, match=f"'data/{key}' is missing 1 of its 4 chunks"):
+        load_replay_buffer(path, keys=KEYS)
+
+
+def test_a_store_with_every_action_chunk_deleted_is_refused(tmp_path):
+    import shutil
+
+    path = replay_store(tmp_path / "d.zarr")
+    shutil.rmtree(path / "data" / "action" / "c")
+    with pytest.raises(DatasetError, match="'data/action' is missing 4 of its 4 chunks"):
+        load_replay_buffer(path, keys=KEYS)
+
+
+def test_episode_ends_that_do_not_increase_are_refused(tmp_path):
+    import zarr
+
+    path = replay_store(tmp_path / "d.zarr")
+    zarr.open_group(str(path), mode="r+")["meta/episode_ends"][2] = 40
+    with pytest.raises(DatasetError, match="episode_ends is not increasing"):
+        load_replay_buffer(path, keys=KEYS)
+
+
+def test_an_episode_whose_commanded_position_never_moves_is_refused(tmp_path):
+    import zarr
+
+    path = replay_store(tmp_path / "d.zarr")
+    action = zarr.open_group(str(path), mode="r+")["data/action"]
+    action[80:120, :3] = 0.25  # episode 2 overwritten with one pose
+    with pytest.raises(DatasetError, match=r"episode 2 \(rows 80-119\).*never moves"):
+        load_replay_buffer(path, keys=KEYS)
+
+
+def test_an_array_with_one_value_in_every_row_is_refused(tmp_path):
+    import zarr
+
+    path = replay_store(tmp_path / "d.zarr")
+    zarr.open_group(str(path), mode="r+")["data/image"][:] = 7
+    with pytest.raises(DatasetError, match="'data/image' holds the same value in every row"):
+        load_replay_buffer(path, keys=KEYS)
 
 
 def test_normaliser_maps_the_range_to_unit_interval_and_a_constant_dimension_back_to_itself():
