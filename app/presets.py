@@ -53,7 +53,7 @@ DIFFUSION_LR = {"drum": 1e-3, "duck": 1e-3}
 # (`policy.augment.OcclusionAugment`), on top of the occluder intervals recorded in the
 # demonstrations. docs/evaluation.md ("Occlusion") argues the figure. Tasks not listed, or
 # datasets without recorded blocked frames, train without it.
-OCCLUSION_SWAP = {"duck": 0.15}
+OCCLUSION_SWAP = {"duck": 0.1}
 
 # Diff-Control's blind training (`DiffControlOptions.blind_transition_prob`): the share of the
 # transition model's training windows that are given the blocked view besides those already
