@@ -2,10 +2,23 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 import scenes
+from scenes.experts import MAX_PAUSE, DuckExpert
+
+
+def load_average_check():
+    """scripts/duck_average_check.py as a module (scripts/ is not a package)."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / "duck_average_check.py"
+    spec = importlib.util.spec_from_file_location("duck_average_check", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def run_episode(env, policy, seed):
@@ -38,7 +51,7 @@ def test_duck_expert_scoops_the_duck(duck, seed):
     info, actions = run_episode(duck, scenes.expert(duck), seed)
     assert info["success"] and info["failure"] == ""
     assert info["duck_height"] > 0.005 and info["in_ladle"]
-    assert 40 <= len(actions) <= 100
+    assert 40 <= len(actions) < scenes.task_config("duck").max_episode_steps
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
@@ -74,6 +87,69 @@ def test_experts_vary_between_seeds(drum, duck):
         _, a = run_episode(env, scenes.expert(env), 10)
         _, b = run_episode(env, scenes.expert(env), 11)
         assert len(a) != len(b) or not np.allclose(a, b)
+
+
+def test_duck_strategy_is_drawn_per_demonstration_not_from_the_scene(duck):
+    """Two demonstrators given the same scene may go round different sides of the duck."""
+    duck.reset(seed=1)
+    scene = duck.unwrapped.duck_pos
+    sides = set()
+    for demonstration in range(8):
+        policy = scenes.expert(duck)
+        obs, info = duck.reset(seed=1)  # the same scene every time
+        duck.unwrapped.episode_seed = demonstration  # another person's draws
+        policy(obs, info)
+        np.testing.assert_allclose(duck.unwrapped.duck_pos, scene)
+        sides.add(policy.strategy)
+    assert sides == {"left", "right"}
+    # Over many scenes, neither side belongs to one half of the tank.
+    by_half = {True: set(), False: set()}
+    for seed in range(30):
+        policy = scenes.expert(duck)
+        obs, info = duck.reset(seed=seed)
+        policy(obs, info)
+        by_half[bool(duck.unwrapped.duck_pos[1] > 0)].add(policy.strategy)
+    assert by_half[True] == by_half[False] == {"left", "right"}
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_mean_of_two_duck_strategies_is_not_a_scoop(duck, seed):
+    """Replaying the average of the left and right action sequences fails, while each
+    strategy's own actions, replayed the same way, scoop the duck."""
+    row = load_average_check().average_of_strategies(duck, seed)
+    assert row["left"] and row["right"] and row["left_replayed"]
+    assert row["left_realised"] == "left" and row["right_realised"] == "right"
+    assert not row["average"]
+
+
+def test_duck_expert_hesitates_briefly_and_comes_again_after_a_miss(duck):
+    """Pauses vary but stay under the execution horizon (the image cannot time a pause);
+    some demonstrations lift without the duck and try again."""
+    horizon = scenes.task_config("duck").execution_horizon
+    assert MAX_PAUSE < horizon
+    longest_pauses, attempts = [], []
+    for seed in range(20):
+        policy = DuckExpert(duck)
+        info, actions = run_episode(duck, policy, seed)
+        assert info["success"]
+        attempts.append(policy.attempts)
+        same = np.all(np.isclose(actions[1:], actions[:-1]), axis=1)
+        # Runs of repeated commands until the last slide under the duck ends (the ladle
+        # held up at the end is the goal, not a pause).
+        lift = np.flatnonzero(actions[:, 2] <= actions[:, 2].min() + 1e-6)[-1]
+        runs, run = [], 0
+        for repeat in same[:lift]:
+            run = run + 1 if repeat else 0
+            runs.append(run)
+        longest_pauses.append(max(runs, default=0))
+    assert max(longest_pauses) <= MAX_PAUSE
+    assert len(set(longest_pauses)) >= 3  # pauses of different lengths
+    assert 1 <= sum(a > 1 for a in attempts) <= 10  # occasional corrections
+
+
+def test_duck_expert_refuses_an_unknown_strategy(duck):
+    with pytest.raises(scenes.SceneError, match="strategy must be one of"):
+        DuckExpert(duck, "middle")
 
 
 def test_expert_refuses_other_envs():
