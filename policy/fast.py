@@ -1,0 +1,597 @@
+"""A fast inference path for the diffusion methods, with the same windows as `sample`.
+
+A denoising step of the shipped networks is about 10 MFLOP spread over ~150 small operators,
+so at batch 1 the time goes to framework overhead per operator, not to arithmetic. This module
+restructures the work so that per window there is as little of it as possible:
+
+- Everything that does not depend on the noisy sample is computed once per window: the
+  observation features, every residual block's FiLM scale and bias for every denoising step
+  (one matrix product per block for all steps), and the transition model's encoding of the
+  previous window.
+- Diff-Control's transition model runs in the same operators as the base: its down path and
+  middle block are copies of the base's, so the two are stacked channel-wise and run as grouped
+  convolutions (groups=2). GroupNorm groups never straddle the two halves, so this is exact.
+  Its zero convolutions are folded into one 1x1 convolution that also adds the base's skip.
+- The scheduler (diffusers' DDIM or DDPM, still the reference) is read once into per-step
+  coefficients, so a step is x0 = clip(a x - b eps), x <- c x0 + d x + e eps + s noise.
+
+`LeanDenoiser` is that network as a plain torch module. `FastSampler` runs it with a backend:
+"onnxruntime" (the network exported to ONNX once per policy and cached on disk; it runs the
+~150 operators of a step in a few hundred microseconds) or "torch" (the same restructured
+network in eager torch, the fallback when onnxruntime is not installed). `make_fast_sampler`
+picks the backend and says once when it has to fall back.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from policy.errors import ConfigError
+
+# ---------------------------------------------------------------------------------------
+# The scheduler, read into coefficients
+
+
+@dataclass
+class StepTable:
+    """Per-step coefficients of a diffusers DDIM/DDPM schedule (S steps).
+
+    timesteps: (S,) int64 diffusion steps, in the order they are run.
+    coef: (S, 6) float32 rows (a, b, c, d, e, s):
+        x0 = clamp(a * x - b * eps, -1, 1);  x_prev = c * x0 + d * x + e * eps + s * noise.
+    noisy: (S,) bool, whether the step draws fresh noise (DDPM with t > 0).
+    """
+
+    timesteps: torch.Tensor
+    coef: torch.Tensor
+    noisy: list[bool]
+
+
+def step_table(scheduler, sampler: str) -> StepTable:
+    """Read a scheduler whose `set_timesteps` was called into a `StepTable`.
+
+    The formulas are diffusers' own (DDIMScheduler.step with eta=0 and DDPMScheduler.step with
+    its fixed_small variance), evaluated in float32 as diffusers does.
+    """
+    acp = scheduler.alphas_cumprod
+    one = torch.tensor(1.0)
+    rows, noisy = [], []
+    for t in scheduler.timesteps.tolist():
+        if sampler == "ddim":
+            prev_t = t - scheduler.config.num_train_timesteps // scheduler.num_inference_steps
+            a_prev = acp[prev_t] if prev_t >= 0 else scheduler.final_alpha_cumprod
+        else:
+            prev_t = int(scheduler.previous_timestep(t))
+            a_prev = acp[prev_t] if prev_t >= 0 else one
+        a_t = acp[t]
+        beta_t = 1 - a_t
+        a, b = 1 / a_t**0.5, beta_t**0.5 / a_t**0.5
+        if sampler == "ddim":
+            c, d, e, s = a_prev**0.5, 0.0 * one, (1 - a_prev) ** 0.5, 0.0 * one
+            noisy.append(False)
+        else:
+            cur_alpha = a_t / a_prev
+            cur_beta = 1 - cur_alpha
+            c = a_prev**0.5 * cur_beta / beta_t
+            d = cur_alpha**0.5 * (1 - a_prev) / beta_t
+            e = 0.0 * one
+            s = scheduler._get_variance(t) ** 0.5 if t > 0 else 0.0 * one
+            noisy.append(t > 0)
+        rows.append(
+            torch.stack([torch.as_tensor(v, dtype=torch.float32) for v in (a, b, c, d, e, s)])
+        )
+    return StepTable(scheduler.timesteps.to(torch.long), torch.stack(rows), noisy)
+
+
+def scheduler_update(
+    x: torch.Tensor, eps: torch.Tensor, coef: torch.Tensor, noise: torch.Tensor
+) -> torch.Tensor:
+    """One scheduler step from a `StepTable` row coef (6,)."""
+    x0 = (coef[0] * x - coef[1] * eps).clamp(-1.0, 1.0)
+    return coef[2] * x0 + coef[3] * x + coef[4] * eps + coef[5] * noise
+
+
+# ---------------------------------------------------------------------------------------
+# The restructured network
+
+
+class _Conv(nn.Module):
+    """Conv1d weights of one or more stacked branches (groups = branches)."""
+
+    def __init__(self, convs: list[nn.Conv1d]) -> None:
+        super().__init__()
+        first = convs[0]
+        self.weight = nn.Parameter(torch.cat([c.weight.detach() for c in convs]), False)
+        self.bias = nn.Parameter(torch.cat([c.bias.detach() for c in convs]), False)
+        self.stride, self.padding, self.groups = first.stride, first.padding, len(convs)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.conv1d(x, self.weight, self.bias, self.stride, self.padding, 1, self.groups)
+
+
+class _Norm(nn.Module):
+    """GroupNorm of stacked branches: branches * groups groups over the stacked channels."""
+
+    def __init__(self, norms: list[nn.GroupNorm]) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.cat([n.weight.detach() for n in norms]), False)
+        self.bias = nn.Parameter(torch.cat([n.bias.detach() for n in norms]), False)
+        self.groups = norms[0].num_groups * len(norms)
+        self.eps = norms[0].eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.group_norm(x, self.groups, self.weight, self.bias, self.eps)
+
+
+class _ConvBlock(nn.Module):
+    """`policy.unet.Conv1dBlock` (Conv1d -> GroupNorm -> Mish) of stacked branches."""
+
+    def __init__(self, blocks: list) -> None:
+        super().__init__()
+        self.conv = _Conv([b.block[0] for b in blocks])
+        self.norm = _Norm([b.block[1] for b in blocks])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.mish(self.norm(self.conv(x)))
+
+
+class _ResBlock(nn.Module):
+    """`policy.unet.ConditionalResidualBlock1D` of stacked branches, FiLM given per call."""
+
+    def __init__(self, blocks: list) -> None:
+        super().__init__()
+        first = blocks[0]
+        self.film_scale = first.film_scale
+        self.channels = first.c_out * len(blocks)
+        self.conv1 = _ConvBlock([b.conv1 for b in blocks])
+        self.conv2 = _ConvBlock([b.conv2 for b in blocks])
+        self.residual = (
+            _Conv([b.residual for b in blocks]) if isinstance(first.residual, nn.Conv1d) else None
+        )
+        #: the FiLM linear layers, read once per window by `LeanDenoiser.film_table`.
+        self.films = [b.film[1] for b in blocks]
+
+    @property
+    def film_size(self) -> int:
+        return self.channels * (2 if self.film_scale else 1)
+
+    def film_rows(self, cond: torch.Tensor) -> torch.Tensor:
+        """(N, cond_dim) -> (N, film_size): [scales of all branches, biases of all branches]."""
+        outs = [lin(F.mish(cond)) for lin in self.films]
+        if not self.film_scale:
+            return torch.cat(outs, dim=-1)
+        c = outs[0].shape[-1] // 2
+        return torch.cat([o[:, :c] for o in outs] + [o[:, c:] for o in outs], dim=-1)
+
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        out = self.conv1(x)
+        if self.film_scale:
+            scale, bias = film[:, : self.channels, None], film[:, self.channels :, None]
+            out = out * scale + bias
+        else:
+            out = out + film[:, :, None]
+        out = self.conv2(out)
+        return out + (x if self.residual is None else self.residual(x))
+
+
+class LeanDenoiser(nn.Module):
+    """A diffusion policy's noise prediction restructured for inference (see module docstring).
+
+    Built from a `DiffusionPolicy`'s U-Net for windows (W, A), and for Diff-Control from its
+    transition model too (`transition` given): then the down path and middle block run base and
+    copy stacked (`stack`, one grouped convolution for both) or one after the other.
+    The weights are copied: build it after loading, not during training.
+
+    forward(x (B, W, A) normalised noisy window, film (B, film_size) this step's row of
+    `film_table`, control (B, A, W) `control_input` or None) -> eps (B, W, A).
+    """
+
+    def __init__(
+        self, unet, window: int, action_dim: int, transition=None, stack: bool = True
+    ) -> None:
+        super().__init__()
+        self.window, self.action_dim = window, action_dim
+        self.stacked = transition is not None and stack
+        self.separate = transition is not None and not stack
+        main = [unet, transition] if self.stacked else [unet]
+        self.step_encoder = unet.step_encoder
+        self.down, self.downsample = self._down_path(main)
+        self.mid = self._mid(main)
+        self.up = nn.ModuleList()
+        self.upsample = nn.ModuleList()
+        for block in unet.up:
+            self.up.append(nn.ModuleList([_ResBlock([block["res1"]]), _ResBlock([block["res2"]])]))
+            self.upsample.append(block["up"])
+        self.final = nn.ModuleList([_ConvBlock([unet.final[0]])])
+        self.final_conv = unet.final[1]
+        self.merge = nn.ModuleList()
+        self.prev_encoder = None
+        blocks = [*self.down, self.mid, *self.up]
+        if self.stacked:
+            # base skip + zero_conv(copy's skip) as one 1x1 conv over the stacked channels:
+            # weight [I | W_zero], bias b_zero. At initialisation W_zero = 0: exactly the base.
+            for zero in [*transition.zero_skips, transition.zero_mid]:
+                c = zero.weight.shape[0]
+                w = torch.cat([torch.eye(c)[:, :, None], zero.weight.detach()], dim=1)
+                conv = nn.Conv1d(2 * c, c, 1)
+                conv.weight = nn.Parameter(w, False)
+                conv.bias = nn.Parameter(zero.bias.detach().clone(), False)
+                self.merge.append(conv)
+        if self.separate:
+            self.copy_down, self.copy_downsample = self._down_path([transition])
+            self.copy_mid = self._mid([transition])
+            self.merge.extend([*transition.zero_skips, transition.zero_mid])
+            blocks += [*self.copy_down, self.copy_mid]
+        if transition is not None:
+            self.prev_encoder = transition.prev_encoder
+        self.blocks = [b for pair in blocks for b in pair]
+        self.film_size = sum(b.film_size for b in self.blocks)
+        self.requires_grad_(False)
+
+    @staticmethod
+    def _down_path(branches: list) -> tuple[nn.ModuleList, nn.ModuleList]:
+        down, downsample = nn.ModuleList(), nn.ModuleList()
+        for i, level in enumerate(branches[0].down):
+            levels = [b.down[i] for b in branches]
+            down.append(
+                nn.ModuleList(
+                    [_ResBlock([lv.res1 for lv in levels]), _ResBlock([lv.res2 for lv in levels])]
+                )
+            )
+            is_conv = isinstance(level.down, nn.Conv1d)
+            downsample.append(_Conv([lv.down for lv in levels]) if is_conv else nn.Identity())
+        return down, downsample
+
+    @staticmethod
+    def _mid(branches: list) -> nn.ModuleList:
+        return nn.ModuleList(
+            [_ResBlock([b.mid.res1 for b in branches]), _ResBlock([b.mid.res2 for b in branches])]
+        )
+
+    @torch.no_grad()
+    def film_table(self, timesteps: torch.Tensor, obs_feature: torch.Tensor) -> torch.Tensor:
+        """(S,) steps and (B, obs_dim) features -> (S, B, film_size) FiLM rows of every block."""
+        s, b = timesteps.shape[0], obs_feature.shape[0]
+        steps = self.step_encoder(timesteps.repeat_interleave(b))
+        cond = torch.cat([steps, obs_feature.repeat(s, 1)], dim=-1)
+        rows = torch.cat([blk.film_rows(cond) for blk in self.blocks], dim=-1)
+        return rows.reshape(s, b, self.film_size)
+
+    @torch.no_grad()
+    def control_input(self, prev_norm: torch.Tensor) -> torch.Tensor:
+        """(B, W, A) normalised previous window -> (B, A, W), what the copy adds to its input."""
+        return self.prev_encoder(prev_norm.transpose(1, 2))
+
+    def forward(
+        self, x: torch.Tensor, film: torch.Tensor, control: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        h = x.transpose(1, 2)
+        inp = h
+        if self.stacked:
+            h = torch.cat([h, h + control], dim=1)
+        offset = 0
+
+        def block(blk: _ResBlock, inp: torch.Tensor) -> torch.Tensor:
+            nonlocal offset
+            out = blk(inp, film[:, offset : offset + blk.film_size])
+            offset += blk.film_size
+            return out
+
+        def down_mid(h, down, downsample, mid):
+            skips = []
+            for (res1, res2), ds in zip(down, downsample, strict=True):
+                h = block(res2, block(res1, h))
+                skips.append(h)
+                h = ds(h)
+            return skips, block(mid[1], block(mid[0], h))
+
+        skips, h = down_mid(h, self.down, self.downsample, self.mid)
+        if self.stacked:
+            skips = [m(s) for m, s in zip(self.merge[:-1], skips, strict=True)]
+            h = self.merge[-1](h)
+        up_offset = offset
+        offset += sum(b.film_size for pair in self.up for b in pair)
+        if self.separate:
+            copy_skips, copy_mid = down_mid(
+                inp + control, self.copy_down, self.copy_downsample, self.copy_mid
+            )
+            skips = [s + m(c) for m, s, c in zip(self.merge[:-1], skips, copy_skips, strict=True)]
+            h = h + self.merge[-1](copy_mid)
+        offset = up_offset
+        for (res1, res2), up in zip(self.up, self.upsample, strict=True):
+            h = torch.cat([h, skips.pop()], dim=1)
+            h = up(block(res2, block(res1, h)))
+        return self.final_conv(self.final[0](h)).transpose(1, 2)
+
+
+class LeanStep(nn.Module):
+    """One denoising step, network and scheduler update: what a backend runs S times."""
+
+    def __init__(self, net: LeanDenoiser) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x, film, coef, noise, control=None):
+        eps = self.net(x, film, control)
+        return scheduler_update(x, eps, coef, noise)
+
+
+# ---------------------------------------------------------------------------------------
+# Backends
+
+
+class LeanEncoder(nn.Module):
+    """The observation encoder as a module of plain tensors, for export.
+
+    forward(state_norm (B, S) or (B, 0), image (B, 3, H, H) in [0, 1] or (B, 0), lang (B, L) or
+    (B, 0)) -> (B, obs_dim), what `ObservationEncoder` returns. The input checks stay in
+    `FastSampler.sample`, before the call.
+    """
+
+    def __init__(self, encoder) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.has_state = encoder.config.state_dim > 0
+
+    def forward(self, state_norm, image, lang):
+        enc = self.encoder
+        parts = [state_norm] if self.has_state else []
+        if enc.vision is not None:
+            out = enc.vision.stem(image * 2.0 - 1.0)
+            for block in enc.vision.blocks:
+                out = block(out)
+            parts.append(enc.vision.proj(out.mean(dim=(2, 3))))
+        if enc.lang is not None:
+            parts.append(enc.lang(lang))
+        return torch.cat(parts, dim=-1)
+
+
+class _OrtModule:
+    """A module exported once to ONNX (cached on disk) and run by onnxruntime."""
+
+    def __init__(self, module: nn.Module, args: tuple, names: list[str], path: Path, threads: int):
+        import onnxruntime as ort
+
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                torch.onnx.export(
+                    module,
+                    args,
+                    str(tmp),
+                    input_names=names,
+                    output_names=["out"],
+                    dynamic_axes={
+                        n: {0: "batch"} for n, a in zip(names, args, strict=True) if a.ndim > 1
+                    },
+                    opset_version=17,
+                    dynamo=False,
+                )
+            os.replace(tmp, path)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        # Spinning worker threads are what collapses latency when other jobs share the cores.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        options.log_severity_level = 3
+        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.inputs = {i.name for i in self.session.get_inputs()}
+        self.names = names
+
+    def __call__(self, *tensors: torch.Tensor | None) -> torch.Tensor:
+        tensors = tensors[: len(self.names)]  # the base's step is called with control=None
+        feed = {n: t.numpy() for n, t in zip(self.names, tensors, strict=True) if n in self.inputs}
+        return torch.from_numpy(self.session.run(None, feed)[0])
+
+
+BACKENDS = ("auto", "onnxruntime", "torch")
+#: bumped when the exported graphs change, so stale cached ones are not reused.
+_GRAPH_VERSION = "1"
+_warned: set[str] = set()
+
+
+def _say_once(message: str) -> None:
+    if message not in _warned:
+        _warned.add(message)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def onnxruntime_available() -> bool:
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def default_cache_dir() -> Path:
+    """Where exported graphs are kept: $DIFFCONTROL_CACHE or ~/.cache/diffcontrol, /fast."""
+    root = os.environ.get("DIFFCONTROL_CACHE") or Path.home() / ".cache" / "diffcontrol"
+    return Path(root) / "fast"
+
+
+class FastSampler:
+    """`DiffusionPolicy.sample` on the restructured network: the same windows, faster.
+
+    Args:
+        policy: a loaded `DiffusionPolicy` or `DiffControlPolicy` (its weights are copied now;
+            rebuild the sampler if they change).
+        backend: "onnxruntime", "torch" (the restructured network in eager torch), or "auto":
+            onnxruntime when installed, else torch (said once).
+        threads: the backend's intra-op threads; default torch's current thread count.
+        cache_dir: where the exported ONNX graphs are kept across runs (keyed by a hash of the
+            weights); default `default_cache_dir()`.
+
+    `sample` has `DiffusionPolicy.sample`'s signature and contract, including the generator's
+    draws: the start noise and (DDPM) each step's noise come from it in the same order, so a
+    seeded fast window equals the seeded eager one up to float rounding. It only reads the
+    sampler's own immutable state, so it may be called from a worker thread while another
+    thread steps a simulation.
+    """
+
+    def __init__(
+        self,
+        policy,
+        backend: str = "auto",
+        threads: int | None = None,
+        cache_dir: str | Path | None = None,
+    ) -> None:
+        from policy.diffusion_policy import DiffusionPolicy
+
+        if not isinstance(policy, DiffusionPolicy):
+            raise ConfigError(
+                f"The fast path is for the diffusion methods; got {policy.config.method!r}."
+            )
+        if backend not in BACKENDS:
+            raise ConfigError(
+                f"Unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}."
+            )
+        if backend == "auto":
+            backend = "onnxruntime" if onnxruntime_available() else "torch"
+            if backend == "torch":
+                _say_once(
+                    "onnxruntime is not installed: the fast path runs its network in eager "
+                    "torch (pip install onnxruntime for the faster backend)."
+                )
+        elif backend == "onnxruntime" and not onnxruntime_available():
+            raise ConfigError("backend='onnxruntime' needs the onnxruntime package installed.")
+        self.policy = policy.eval()
+        self.backend = backend
+        self.threads = int(threads or torch.get_num_threads())
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        cfg = policy.config
+        transition = getattr(policy, "transition", None) if policy.uses_history else None
+        w, a = cfg.window, cfg.action_dim
+        #: the network given a previous window (Diff-Control), and the base alone (every
+        #: diffusion policy; Diff-Control's first window of an episode).
+        self.base = LeanDenoiser(policy.unet, w, a).eval()
+        self.full = (
+            LeanDenoiser(policy.unet, w, a, transition, stack=False).eval() if transition else None
+        )
+        self.encoder = LeanEncoder(policy.obs_encoder).eval()
+        self._tables: dict[tuple[str, int], StepTable] = {}
+        self._run_base = self._backend_step(self.base, "base")
+        self._run_full = self._backend_step(self.full, "full") if self.full else None
+        self._run_encoder = self._backend_encoder()
+
+    # ---- building ----------------------------------------------------------------------
+    def _key(self, module: nn.Module, part: str) -> Path:
+        digest = hashlib.sha1(f"{_GRAPH_VERSION}:{torch.__version__}:{part}".encode())
+        for name, tensor in module.state_dict().items():
+            digest.update(name.encode())
+            digest.update(str(tuple(tensor.shape)).encode())
+            digest.update(tensor.detach().contiguous().numpy().tobytes())
+        cfg = self.policy.config
+        return self.cache_dir / f"{cfg.task}-{cfg.method}-{part}-{digest.hexdigest()[:16]}.onnx"
+
+    def _backend_step(self, net: LeanDenoiser, part: str):
+        step = LeanStep(net).eval()
+        if self.backend == "torch":
+            return step
+        b, w, a = 2, net.window, net.action_dim
+        args = (
+            torch.zeros(b, w, a),
+            torch.zeros(b, net.film_size),
+            torch.zeros(6),
+            torch.zeros(b, w, a),
+        )
+        names = ["x", "film", "coef", "noise"]
+        if net.prev_encoder is not None:
+            args, names = (*args, torch.zeros(b, a, w)), [*names, "control"]
+        return _OrtModule(step, args, names, self._key(step, part), self.threads)
+
+    def _backend_encoder(self):
+        if self.backend == "torch":
+            return self.encoder
+        cfg = self.policy.config
+        b = 2
+        args = (
+            torch.zeros(b, cfg.state_dim),
+            torch.zeros(b, 3, cfg.image_size, cfg.image_size)
+            if cfg.image_size
+            else torch.zeros(b, 0),
+            torch.zeros(b, cfg.lang_dim) if cfg.lang_dim else torch.zeros(b, 0),
+        )
+        return _OrtModule(
+            self.encoder,
+            args,
+            ["state", "image", "lang"],
+            self._key(self.encoder, "encoder"),
+            self.threads,
+        )
+
+    def table(self, sampler: str, steps: int) -> StepTable:
+        """The `StepTable` of `sampler` with `steps` steps (built once)."""
+        key = (sampler, steps)
+        if key not in self._tables:
+            scheduler = self.policy._scheduler(sampler)
+            scheduler.set_timesteps(steps)
+            self._tables[key] = step_table(scheduler, sampler)
+        return self._tables[key]
+
+    # ---- sampling ----------------------------------------------------------------------
+    @torch.no_grad()
+    def encode_obs(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, obs_dim) features, as `DiffusionPolicy.encode_obs`."""
+        policy, cfg = self.policy, self.policy.config
+        b = policy.check_batch(obs, need_action=False)
+        if cfg.image_size is not None:
+            policy.obs_encoder.vision._check(obs["image"], None)
+        empty = torch.zeros(b, 0)
+        state = policy.state_normalizer.normalize(obs["state"]) if cfg.state_dim else empty
+        image = obs["image"].float().contiguous() if cfg.image_size is not None else empty
+        lang = obs["lang"].float().contiguous() if cfg.lang_dim is not None else empty
+        return self._run_encoder(state.contiguous(), image, lang)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        obs: dict[str, torch.Tensor],
+        num_samples: int = 1,
+        prev_action: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        steps: int | None = None,
+        sampler: str | None = None,
+    ) -> torch.Tensor:
+        """(B, N, W, A) windows in raw units, as `DiffusionPolicy.sample`."""
+        policy, cfg, opts = self.policy, self.policy.config, self.policy.options
+        if num_samples < 1:
+            raise ConfigError(f"`num_samples` should be at least 1. Got num_samples={num_samples}.")
+        sampler = sampler or opts.sampler
+        if sampler not in ("ddim", "ddpm"):
+            raise ConfigError(f"Unknown sampler {sampler!r}; expected one of ddim, ddpm.")
+        if steps is None:
+            steps = opts.num_train_timesteps if sampler == "ddpm" else opts.inference_steps
+        if not 1 <= steps <= opts.num_train_timesteps:
+            raise ConfigError(
+                f"Denoising steps should be between 1 and {opts.num_train_timesteps}. Got {steps}."
+            )
+        feature = self.encode_obs(obs)
+        b = feature.shape[0]
+        net, run, control = self.base, self._run_base, None
+        if prev_action is not None and self.full is not None:
+            policy.check_prev_action(prev_action, b)
+            net, run = self.full, self._run_full
+            prev_norm = policy.action_normalizer.normalize(prev_action.float())
+            control = net.control_input(prev_norm).repeat_interleave(num_samples, 0).contiguous()
+        table = self.table(sampler, steps)
+        films = net.film_table(table.timesteps, feature).repeat_interleave(num_samples, 1)
+        shape = (b * num_samples, cfg.window, cfg.action_dim)
+        x = torch.randn(shape, generator=generator)
+        zeros = torch.zeros(shape)
+        for k, noisy in enumerate(table.noisy):
+            noise = torch.randn(shape, generator=generator) if noisy else zeros
+            x = run(x, films[k].contiguous(), table.coef[k], noise, control)
+        x = policy.action_normalizer.unnormalize(x.clamp(-1.0, 1.0))
+        return x.reshape(b, num_samples, cfg.window, cfg.action_dim)
