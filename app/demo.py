@@ -2,7 +2,10 @@
 
 Starts a viser server with one shared simulation, prints the URL and runs until Ctrl-C.
 It binds 127.0.0.1 unless --host says otherwise (viser's own default is every interface);
-a busy port is replaced by the next free one, said on the console.
+a busy port is replaced by the next free one, said on the console. Only pages the demo itself
+served may connect (see app/web/server.py); any other --host prints a warning and a URL with
+an access token that every request must carry. A host that cannot be bound, or no free port,
+is a one-line error.
 """
 
 from __future__ import annotations
@@ -18,7 +21,11 @@ TASKS = ("duck", "drum", "cosine")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", default="duck", help="first task shown: duck, drum or cosine")
-    parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="interface to bind (default 127.0.0.1; any other needs the printed URL's token)",
+    )
     parser.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
     parser.add_argument(
         "--stream-hz",
@@ -32,6 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.cli import CliError
 
+    # `kill` (SIGTERM) shuts down as cleanly as Ctrl-C. SIGINT is set explicitly: a process
+    # started in the background by a non-interactive shell inherits it ignored, and Python
+    # then leaves it ignored. Set first, so that start-up can be interrupted too.
+    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
     if args.task not in TASKS:
         raise CliError(f"unknown task {args.task!r}; expected one of {', '.join(TASKS)}")
     if not 0 <= args.port <= 65535:
@@ -40,30 +53,39 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--stream-hz should be 0 or more, got {args.stream_hz}")
     os.environ.setdefault("MUJOCO_GL", "egl")
 
+    from app.web.access import choose_port, is_loopback
     from app.web.policies import PolicyBook
-    from app.web.server import DemoApp, port_is_free
+    from app.web.server import DemoApp
 
-    if args.port and not port_is_free(args.host, args.port):
-        print(f"diffcontrol demo: port {args.port} is busy; trying the next free one", flush=True)
+    try:
+        port = choose_port(args.host, args.port)
+    except OSError as exc:
+        raise CliError(f"could not start the server on {args.host}:{args.port}: {exc}") from None
+    if port != args.port:
+        print(f"diffcontrol demo: port {args.port} is busy; using {port}", flush=True)
+    if not is_loopback(args.host):
+        print(
+            f"diffcontrol demo: warning: --host {args.host} lets other machines reach the demo; "
+            "only a browser opened with the URL below (it carries an access token) may use it",
+            file=sys.stderr,
+            flush=True,
+        )
     try:
         app = DemoApp(
             task=args.task,
             host=args.host,
-            port=args.port,
+            port=port,
             stream_hz=args.stream_hz,
             policies=PolicyBook(device=args.device),
         )
     except OSError as exc:
-        raise CliError(f"could not start the server on {args.host}:{args.port}: {exc}") from exc
-    # `kill` (SIGTERM) shuts down as cleanly as Ctrl-C. SIGINT is set explicitly: a process
-    # started in the background by a non-interactive shell inherits it ignored, and Python
-    # then leaves it ignored.
-    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    host = "localhost" if app.host in ("127.0.0.1", "localhost") else app.host
-    print(
-        f"diffcontrol demo: open http://{host}:{app.port} in a browser (Ctrl-C to stop)", flush=True
+        raise CliError(f"could not start the server on {args.host}:{port}: {exc}") from None
+    url = (
+        app.url.replace(f"http://{app.host}:", "http://localhost:")
+        if is_loopback(app.host)
+        else app.url
     )
+    print(f"diffcontrol demo: open {url} in a browser (Ctrl-C to stop)", flush=True)
     try:
         while True:
             time.sleep(0.5)

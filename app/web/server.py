@@ -4,16 +4,19 @@
 as viser nodes), `PlanOverlay` (the sampled windows), the duck's drag gizmo, `Panel` and
 `CosineView`. It implements the session's `View` protocol: the session calls `task_changed`,
 `frame` and `plan` from its thread, with the session's lock held.
+
+Who may connect is `app.web.access`'s job (Host, Origin and token checks).
 """
 
 from __future__ import annotations
 
-import socket
+import secrets
 import threading
 
 import numpy as np
 import viser
 
+from app.web.access import AccessGate, choose_port, gated_websockets, is_loopback
 from app.web.cosine_view import CosineView
 from app.web.mjviser import MjScene
 from app.web.overlays import PlanOverlay
@@ -22,23 +25,16 @@ from app.web.policies import PolicyBook
 from app.web.session import Plan, Session
 
 
-def port_is_free(host: str, port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        try:
-            sock.bind((host, port))
-        except OSError:
-            return False
-    return True
-
-
 class DemoApp:
     """The running web app.
 
     Args:
         task: the first task shown ("duck", "drum" or "cosine").
-        host: interface to bind (127.0.0.1 keeps the demo on this machine).
-        port: port to try first; viser moves to the next free one if it is taken. 0 lets
-            the operating system choose.
+        host: interface to bind (127.0.0.1 keeps the demo on this machine). Any other
+            host requires an access token on every request (see `AccessGate`).
+        port: port to try first; the next free one is taken if it is busy. 0 lets the
+            operating system choose.
+        token: the access token for a non-loopback host (made at random when None).
         stream_hz: most frames per second sent to browsers (0 pauses streaming).
         policies, encoder, session_options: test hooks (fake policies, a fake encoder,
             `make_env`/`expert` for `Session`).
@@ -52,12 +48,19 @@ class DemoApp:
         stream_hz: float = 10.0,
         policies: PolicyBook | None = None,
         encoder=None,
+        token: str | None = None,
         **session_options,
     ) -> None:
         self.requested_port = port
-        self.server = viser.ViserServer(
-            host=host, port=port, label="Diff-Control demo", verbose=False
-        )
+        port = choose_port(host, port)
+        if not is_loopback(host) and token is None:
+            token = secrets.token_urlsafe(16)
+        self.token = None if is_loopback(host) else token
+        self.gate = AccessGate(host, lambda: self.server.get_port(), self.token)
+        with gated_websockets(self.gate):
+            self.server = viser.ViserServer(
+                host=host, port=port, label="Diff-Control demo", verbose=False
+            )
         self.server.scene.set_up_direction("+z")
         self.server.gui.configure_theme(control_width="large")
         self.session = Session(
@@ -86,7 +89,12 @@ class DemoApp:
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
+        """The address to open (with the access token on a non-loopback host)."""
+        host = self.host
+        if ":" in host:
+            host = f"[{host}]"
+        token = f"/?token={self.token}" if self.token else ""
+        return f"http://{host}:{self.port}{token}"
 
     def stop(self) -> None:
         self.session.stop()
