@@ -14,7 +14,15 @@ import pytest
 import zarr
 
 from app.cli import main
-from scenes.dataset import append_episode, collect, open_dataset
+from scenes.dataset import (
+    OCCLUSION_MIN_STEPS,
+    OCCLUSION_START,
+    append_episode,
+    collect,
+    occlusion_interval,
+    open_dataset,
+    record_episode,
+)
 from scenes.errors import DatasetError
 
 SIZE = 32  # small images keep the test fast; the layout is the same at 96
@@ -31,8 +39,10 @@ def check_dataset(path: Path, task: str, episodes: int) -> zarr.Group:
     assert group["data/image"].dtype == np.uint8
     for key, dim in (("action", 7), ("ee_pose", 7), ("target_pos", 3)):
         assert group[f"data/{key}"].shape == (rows, dim)
+    assert group["data/occluded"].shape == (rows,) and group["data/occluded"].dtype == np.uint8
     assert group["meta/instruction"].shape == (episodes,)
     assert group["meta/seed"].shape == (episodes,)
+    assert group["meta/strategy"].shape == (episodes,)
     assert all(isinstance(s, str) and s for s in group["meta/instruction"][:])
     return group
 
@@ -66,7 +76,7 @@ def test_interrupted_collection_resumes_into_a_valid_dataset(tmp_path):
     # (plus the fill value a resize leaves behind before the end is written).
     group = zarr.open_group(str(out), mode="r+")
     rows = group["data/action"].shape[0]
-    for key in ("image", "action", "ee_pose", "target_pos"):
+    for key in ("image", "action", "ee_pose", "target_pos", "occluded"):
         arr = group[f"data/{key}"]
         arr.resize((rows + 17, *arr.shape[1:]))
     group["meta/episode_ends"].resize((3,))
@@ -198,3 +208,76 @@ def test_append_episode_writes_the_end_last(tmp_path):
     append_episode(group, episode)
     append_episode(group, episode)
     assert list(group["meta/episode_ends"][:]) == [3, 6]
+
+
+def test_occluded_frames_are_marked_and_show_the_board_while_the_expert_acts_on(tmp_path):
+    import scenes
+
+    env = scenes.make("duck", image_size=SIZE)
+    try:
+        clear, _ = record_episode(env, scenes.expert(env), 3)
+        blocked, info = record_episode(env, scenes.expert(env), 3, occlusion=(8, 20))
+        assert not env.unwrapped.occluded  # parked again for the next episode
+    finally:
+        env.close()
+    assert info["success"]
+    # The expert saw the true state: the same actions with and without the board.
+    np.testing.assert_array_equal(blocked["action"], clear["action"])
+    marked = np.flatnonzero(blocked["occluded"])
+    assert blocked["occluded"].dtype == np.uint8 and list(marked) == list(range(8, 20))
+    assert not clear["occluded"].any()
+    inside, outside = blocked["image"][8:20].astype(int), blocked["image"][:8].astype(int)
+    np.testing.assert_array_equal(blocked["image"][20:], clear["image"][20:])
+    np.testing.assert_array_equal(outside, clear["image"][:8])
+    # The board fills the frame: the blocked frames are alike whatever the arm does, and far
+    # from the frames of the scene they replace.
+    assert np.abs(inside - inside[0]).mean() < 1.0
+    assert np.abs(inside - clear["image"][8:20].astype(int)).mean() > 20.0
+
+
+def test_collect_occludes_the_share_of_episodes_it_is_told(tmp_path):
+    out = tmp_path / "duck.zarr"
+    collect("duck", 2, out, seed=2, image_size=SIZE, progress=False, occlusion_fraction=1.0)
+    group = check_dataset(out, "duck", 2)
+    occluded, ends = group["data/occluded"][:], group["meta/episode_ends"][:]
+    for start, end, seed in zip(np.r_[0, ends[:-1]], ends, group["meta/seed"][:], strict=True):
+        rows = np.flatnonzero(occluded[start:end])
+        first, last = rows[0], rows[-1]
+        assert OCCLUSION_START[0] <= first <= OCCLUSION_START[1]
+        assert list(rows) == list(range(first, last + 1))  # one interval
+        assert last + 1 - first >= OCCLUSION_MIN_STEPS or last == end - start - 1
+        assert (first, last + 1) == tuple(
+            np.minimum(occlusion_interval(seed, 1.0, 150), end - start)
+        )
+    assert set(group["meta/strategy"][:]) <= {"left", "right"}
+    share = np.mean([occlusion_interval(seed, 0.5, 150) is not None for seed in range(400)])
+    assert 0.4 < share < 0.6
+    assert all(occlusion_interval(seed, 0.0, 150) is None for seed in range(100))
+
+
+def test_a_dataset_from_before_the_occluder_key_resumes_and_loads(tmp_path):
+    from policy.dataset import load_replay_buffer
+
+    out = tmp_path / "drum.zarr"
+    collect("drum", 1, out, image_size=SIZE, progress=False)
+    group = zarr.open_group(str(out), mode="r+")
+    rows = group["data/action"].shape[0]
+    del group["data/occluded"], group["meta/strategy"]  # as the first datasets were written
+    assert load_replay_buffer(out, keys=("image",))["action"].shape == (rows, 7)
+    collect("drum", 2, out, image_size=SIZE, progress=False, occlusion_fraction=1.0)
+    group = check_dataset(out, "drum", 2)
+    occluded = group["data/occluded"][:]
+    assert not occluded[:rows].any() and occluded[rows:].any()
+    assert list(group["meta/strategy"][:]) == ["", ""]
+
+
+def test_occlusion_fraction_is_checked_and_explained(tmp_path, capsys):
+    out = str(tmp_path / "x.zarr")
+    code = main(["collect", "--task", "duck", "--occlusion-fraction", "1.5", "--out", out])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "--occlusion-fraction must be between 0 and 1, got 1.5" in err
+    assert "Traceback" not in err and not Path(out).exists()
+    with pytest.raises(SystemExit):
+        main(["collect", "--help"])
+    assert "data/occluded" in capsys.readouterr().out
