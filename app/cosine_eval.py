@@ -13,11 +13,18 @@ from policy.runner import WindowExecutor
 from scenes import cosine
 
 
-def sample_at(executor: WindowExecutor, phase: float, num_samples: int) -> np.ndarray:
+def sample_at(
+    executor: WindowExecutor,
+    phase: float,
+    num_samples: int,
+    denoising_steps: int | None = None,
+) -> np.ndarray:
     """(N, W, 1) windows sampled at the state y = cos(phase) with the true history."""
     obs = {"state": np.array([cosine.curve(phase)], dtype=np.float32)}
     prev = cosine.previous_window(phase)
-    return executor.sample(obs, num_samples=num_samples, prev_window=prev)
+    return executor.sample(
+        obs, num_samples=num_samples, prev_window=prev, denoising_steps=denoising_steps
+    )
 
 
 def evaluate(
@@ -27,12 +34,13 @@ def evaluate(
     rollout_starts: int = 4,
     rollout_periods: int = 3,
     seed: int = 0,
+    denoising_steps: int | None = None,
 ) -> dict[str, float]:
     """correct_mode_rate, mode_split, rmse and rollout_rmse for one policy."""
     executor.reset(seed=seed)
     correct, minority, sq_err = [], [], []
     for phase in cosine.eval_phases(num_states):
-        windows = sample_at(executor, float(phase), num_samples)
+        windows = sample_at(executor, float(phase), num_samples, denoising_steps)
         y_now = float(cosine.curve(phase))
         dirs = cosine.direction(windows, y_now)
         truth = cosine.true_direction(float(phase))
@@ -42,7 +50,7 @@ def evaluate(
         target = cosine.true_window(float(phase), windows.shape[1])
         sq_err.append(float(np.mean((windows - target[None]) ** 2)))
     rollouts = [
-        rollout(executor, float(p), rollout_periods, seed=seed + i)
+        rollout(executor, float(p), rollout_periods, seed=seed + i, denoising_steps=denoising_steps)
         for i, p in enumerate(np.linspace(0.3, 2 * np.pi - 0.3, rollout_starts))
     ]
     rollout_sq = [float(np.mean((traj - truth) ** 2)) for traj, truth in rollouts]
@@ -58,7 +66,11 @@ def evaluate(
 
 
 def rollout(
-    executor: WindowExecutor, phase0: float, periods: int, seed: int = 0
+    executor: WindowExecutor,
+    phase0: float,
+    periods: int,
+    seed: int = 0,
+    denoising_steps: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Closed loop from y = cos(phase0) with the true history: the policy's values replace the
     state after every executed action. Returns (generated, true) arrays of shape (T,)."""
@@ -67,7 +79,9 @@ def rollout(
     y = float(cosine.curve(phase0))
     generated: list[float] = []
     while len(generated) < steps:
-        actions = executor.act({"state": np.array([y], dtype=np.float32)})
+        actions = executor.act(
+            {"state": np.array([y], dtype=np.float32)}, denoising_steps=denoising_steps
+        )
         for a in actions[:, 0]:
             generated.append(float(a))
             y = float(a)

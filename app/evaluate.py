@@ -1,7 +1,9 @@
 """`diffcontrol eval`: evaluate a trained policy on a task.
 
 cosine: the toy's metrics (correct_mode_rate, mode_split, rmse, rollout_rmse).
-duck, drum: closed-loop rollouts in simulation (success_rate, durations, execution gaps).
+duck, drum: closed-loop rollouts in simulation (success_rate, durations, execution gaps), each
+an `app.episode.Episode` with the task's protocol (`app.catalogue.EvalProtocol`): the seeds,
+`--occlude` and `--move-duck`.
 With --json the last line of stdout is one JSON object {"task", "method", "metrics", ...}.
 """
 
@@ -13,37 +15,80 @@ import sys
 
 from app.cli import CliError
 
-TASKS = ("cosine", "duck", "drum")
-METHODS = ("diff_control", "diffusion_policy", "image_bc", "modattn", "bcz_lstm")
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, choices=TASKS)
-    p.add_argument("--method", required=True, choices=METHODS)
+    from app.catalogue import PROTOCOL, method_names, task_names
+
+    p.add_argument("--task", required=True, choices=task_names())
+    p.add_argument("--method", required=True, choices=method_names())
     p.add_argument(
         "--checkpoint", help="checkpoint directory (default: the shipped one in assets/)"
     )
-    p.add_argument("--trials", type=int, default=25, help="duck/drum: rollouts (default 25)")
+    p.add_argument(
+        "--trials",
+        type=int,
+        default=PROTOCOL.trials,
+        help=f"duck/drum: rollouts (default {PROTOCOL.trials})",
+    )
     p.add_argument("--samples", type=int, default=20, help="cosine: windows sampled per test state")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--occlude", action="store_true", help="duck/drum: block the camera mid-episode")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help=f"episode seeds are {PROTOCOL.seed_offset} + SEED + i (default 0)",
+    )
+    p.add_argument(
+        "--occlude",
+        action="store_true",
+        help=f"duck/drum: block the camera from control step {PROTOCOL.occlude_from_step} "
+        "to the end",
+    )
+    p.add_argument(
+        "--move-duck",
+        action="store_true",
+        help=f"duck: at control step {PROTOCOL.move_duck_at_step} move the duck "
+        f"{PROTOCOL.move_duck_offset_cm[0]:g}-{PROTOCOL.move_duck_offset_cm[1]:g} cm to a "
+        "random free spot (seeded per trial)",
+    )
     p.add_argument(
         "--instruction", help="duck/drum: instruction text (default: each episode's own)"
     )
-    p.add_argument("--steps", type=int, help="denoising steps (diffusion methods)")
+    p.add_argument(
+        "--denoising-steps",
+        type=int,
+        help="inference steps of the diffusion methods (default: the checkpoint's)",
+    )
+    p.add_argument("--steps", type=int, dest="old_steps", help=argparse.SUPPRESS)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.catalogue import EvalRequest, task
     from app.checkpoints import load_executor
 
-    if args.task == "cosine" and (args.occlude or args.instruction):
-        raise CliError("--occlude and --instruction apply to duck and drum, not cosine.")
+    if args.old_steps is not None:
+        raise CliError("--steps was renamed: use --denoising-steps N (denoising steps).")
     if args.trials < 1 or args.samples < 1:
         raise CliError("--trials and --samples should be at least 1.")
-    if args.steps is not None and args.steps < 1:
-        raise CliError("--steps should be at least 1.")
+    if args.denoising_steps is not None and args.denoising_steps < 1:
+        raise CliError("--denoising-steps should be at least 1.")
+    info = task(args.task)
+    request = EvalRequest(
+        trials=args.trials,
+        seed=args.seed,
+        occlude=args.occlude,
+        move_duck=args.move_duck,
+        instruction=args.instruction,
+        samples=args.samples,
+        denoising_steps=args.denoising_steps,
+        progress=not args.no_progress,
+    )
+    try:
+        info.check_request(info, request)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     from policy.train import resolve_device
 
     resolve_device(args.device)
@@ -52,22 +97,7 @@ def run(args: argparse.Namespace) -> int:
     executor = load_executor(
         args.task, args.method, device=args.device, checkpoint=args.checkpoint, seed=args.seed
     )
-    executor.denoising_steps = args.steps
-    if args.task == "cosine":
-        from app.cosine_eval import evaluate
-
-        metrics = evaluate(executor, num_samples=args.samples, seed=args.seed)
-    else:
-        from app.rollout import evaluate_task
-
-        metrics = evaluate_task(
-            executor,
-            args.task,
-            trials=args.trials,
-            seed=args.seed,
-            occlude=args.occlude,
-            instruction=args.instruction,
-        )
+    metrics = info.evaluate(info, executor, request)
     result = {
         "task": args.task,
         "method": args.method,

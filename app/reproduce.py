@@ -270,14 +270,12 @@ def _run_piece(piece: Piece, seed: int, device: str, progress: bool, moments_for
     if piece.kind == "sampling":
         moments = moments_for(executor.config.image_size or 96)
         return {"sampling": drum_sampling(executor, moments, piece.count, seed)}
-    metrics = evaluate_task(
-        executor,
-        piece.task,
-        trials=piece.count,
-        seed=seed,
-        occlude=piece.kind == "occlusion",
-        progress=progress,
+    from app.catalogue import EvalRequest
+
+    request = EvalRequest(
+        trials=piece.count, seed=seed, occlude=piece.kind == "occlusion", progress=progress
     )
+    metrics = evaluate_task(executor, piece.task, request)
     return {"metrics": metrics}
 
 
@@ -461,9 +459,9 @@ def _assemble(command, settings, seed, checkpoints, not_trained, done, started) 
 
 
 def _occlude_step() -> int:
-    from app.rollout import OCCLUDE_FROM_STEP
+    from app.catalogue import PROTOCOL
 
-    return OCCLUDE_FROM_STEP
+    return PROTOCOL.occlude_from_step
 
 
 def _pct(x: float) -> str:

@@ -126,6 +126,8 @@ class SlotAttentionLayer(nn.Module):
 class ModAttnPolicy(Policy):
     """Zhou et al.'s modular attention policy: sub-module query slots over perception tokens."""
 
+    options_class = ModAttnOptions
+
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__(config)
         if config.image_size is None:
@@ -139,7 +141,7 @@ class ModAttnPolicy(Policy):
                 f"needs x, y, z first. Got action_dim={config.action_dim}."
             )
         self.options: ModAttnOptions = options_from_dict(
-            ModAttnOptions, config.method_options, config.method
+            self.options_class, config.method_options, config.method
         )
         opts = self.options
         dim = opts.embed_dim

@@ -1,36 +1,79 @@
-"""Method name -> policy class. Classes are imported on first use."""
+"""The methods: name -> policy class and the facts about it a caller needs.
+
+This is the one list of methods of the policy layer. `policy.config.METHODS` holds the same
+names (the config validates them without importing every network); the app's presentation
+facts (labels, colours, the paper's numbers) are keyed by them in `app/catalogue.py`.
+
+Adding a method: its file in `policy/` (a `Policy` subclass with an `options_class`
+dataclass), one `MethodSpec` row below, its name in `policy.config.METHODS`, and its label
+in `app/catalogue.py`.
+"""
 
 from __future__ import annotations
 
-import importlib
+from dataclasses import dataclass
 
 from policy.base import Policy
+from policy.bcz_lstm import BCZLSTMPolicy
 from policy.config import METHODS, PolicyConfig
+from policy.diff_control import DiffControlPolicy
+from policy.diffusion_policy import DiffusionPolicy
 from policy.errors import ConfigError
+from policy.image_bc import ImageBCPolicy
+from policy.modattn import ModAttnPolicy
 
-_CLASSES: dict[str, str] = {
-    "diffusion_policy": "policy.diffusion_policy:DiffusionPolicy",
-    "diff_control": "policy.diff_control:DiffControlPolicy",
-    "image_bc": "policy.image_bc:ImageBCPolicy",
-    "bcz_lstm": "policy.bcz_lstm:BCZLSTMPolicy",
-    "modattn": "policy.modattn:ModAttnPolicy",
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One method.
+
+    Attributes:
+        name: the method's name everywhere (CLI, checkpoints, results, GUI).
+        policy_class: the `Policy` subclass.
+        needs_image: it cannot be built without a camera image (so not for the cosine toy).
+    """
+
+    name: str
+    policy_class: type[Policy]
+    needs_image: bool = False
+
+    @property
+    def options_class(self) -> type:
+        """The dataclass `PolicyConfig.method_options` is read into."""
+        return self.policy_class.options_class
+
+    @property
+    def uses_history(self) -> bool:
+        """It reads the previous window (Diff-Control, BC-Z LSTM)."""
+        return self.policy_class.uses_history
+
+    @property
+    def stochastic(self) -> bool:
+        """Its windows differ from call to call (the diffusion methods)."""
+        return self.policy_class.stochastic
+
+
+SPECS: dict[str, MethodSpec] = {
+    spec.name: spec
+    for spec in (
+        MethodSpec("diff_control", DiffControlPolicy),
+        MethodSpec("diffusion_policy", DiffusionPolicy),
+        MethodSpec("image_bc", ImageBCPolicy, needs_image=True),
+        MethodSpec("modattn", ModAttnPolicy, needs_image=True),
+        MethodSpec("bcz_lstm", BCZLSTMPolicy, needs_image=True),
+    )
 }
-assert set(_CLASSES) == set(METHODS)
+assert tuple(SPECS) == METHODS, "policy.config.METHODS and the registry disagree"
+
+
+def method_spec(method: str) -> MethodSpec:
+    if method not in SPECS:
+        raise ConfigError(f"Unknown method {method!r}; expected one of {', '.join(SPECS)}.")
+    return SPECS[method]
 
 
 def policy_class(method: str) -> type[Policy]:
-    if method not in _CLASSES:
-        raise ConfigError(f"Unknown method {method!r}; expected one of {', '.join(METHODS)}.")
-    module_name, class_name = _CLASSES[method].split(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name != module_name:
-            raise
-        raise ConfigError(
-            f"Method {method!r} is not built yet ({module_name} is missing)."
-        ) from exc
-    return getattr(module, class_name)
+    return method_spec(method).policy_class
 
 
 def build_policy(config: PolicyConfig) -> Policy:

@@ -240,6 +240,12 @@ class ArmTaskEnv(gymnasium.Env):
         )
         return vel[3:]
 
+    def observe(self) -> dict[str, np.ndarray]:
+        """The observation now, with a freshly rendered frame (after a perturbation: the
+        occluder moved, the duck moved), without stepping."""
+        self._last_image = None
+        return self._observation()
+
     def set_occluded(self, occluded: bool) -> None:
         """Put the occluder board in front of the camera (True) or park it (False)."""
         self.occluded = bool(occluded)

@@ -3,7 +3,7 @@
     python scripts/drum_picture.py [--episodes 5] [--samples 8] [--run diff_control] [--json]
 
 Runs the drum as `diffcontrol demo --task drum` does with Compare on: one policy (`--run`)
-drives the arm through `app.rollout.run_episode`, sampling `--samples` windows at every replan
+drives the arm through an `app.episode.Episode`, sampling `--samples` windows at every replan
 and executing the first; the other policy samples as many from the same observation (and
 previous window). A window "strikes" if its z goes below 4 cm above the drum head (the hover pose is
 7.4-10.4 cm above it). Replans are grouped by the hits counted so far; for each group the
@@ -41,7 +41,7 @@ def main() -> int:
     sys.path.insert(0, str(REPO))
     import scenes
     from app.checkpoints import load_executor
-    from app.rollout import run_episode
+    from app.episode import Episode, PolicyDriver, SamplerSettings
     from policy.errors import CheckpointError
     from policy.language import get_text_encoder
 
@@ -55,14 +55,22 @@ def main() -> int:
     runner = executors[args.run]
     other = next(m for m in METHODS if m != args.run)
     rows: list[dict] = []
+    last_info: dict = {}
 
-    def record(pobs, prev, info) -> None:
+    def record(event) -> None:
         # The running policy's windows are the ones it sampled for this replan (the first is
-        # executed); the other's come from the same observation and previous window.
+        # executed); the other's come from the same observation and previous window. The
+        # replan was made from the previous step's observation, so its hits are that step's.
+        info, last_info["info"] = last_info.get("info", event.info), event.info
+        if not event.replanned:
+            return
+        plan = event.plan
         head = float(env.unwrapped.drum_pos[2])
         windows = {
-            args.run: runner.last_samples,
-            other: executors[other].sample(pobs, num_samples=args.samples, prev_window=prev),
+            args.run: plan.samples,
+            other: executors[other].sample(
+                plan.observation, num_samples=args.samples, prev_window=plan.prev_window
+            ),
         }
         row = {"hits": int(info.get("hits", 0))}
         for method, samples in windows.items():
@@ -73,9 +81,9 @@ def main() -> int:
     for episode in range(args.episodes):
         seed = args.seed + episode
         executors[other].reset(seed=seed)
-        result = run_episode(
-            env, runner, seed, encoder=encoder, num_samples=args.samples, on_replan=record
-        )
+        last_info.clear()
+        driver = PolicyDriver(runner, SamplerSettings(num_samples=args.samples))
+        result = Episode(env, driver, seed, encoder=encoder, observer=record).run()
         outcomes.append({"seed": seed, "success": result.success, **result.progress})
     env.close()
 
