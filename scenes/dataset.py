@@ -19,9 +19,9 @@ on resume (zeros and "": nothing was occluded then); readers that do not ask for
 see them.
 
 Occlusion (`occlusion_fraction`): that share of the episodes, drawn per seed, has the
-occluder board in front of the camera from a control step between `OCCLUSION_START` to a
-length of at least `OCCLUSION_MIN_STEPS` (often to the end), while the expert goes on acting
-on the true state; the policies learn to carry on through a blocked view.
+occluder board in front of the camera from a control step in `OCCLUSION_START` for at least
+`OCCLUSION_MIN_STEPS` steps (often to the end), while the expert goes on acting on the true
+state; the policies can learn to carry on through a blocked view.
 """
 
 from __future__ import annotations

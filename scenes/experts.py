@@ -64,7 +64,7 @@ class DuckExpert(_Expert):
     from: "right" turns the scoop direction 0.75-1.05 rad counter-clockwise from the line
     robot -> duck (the bowl starts at the duck's right, seen from the robot, and slides
     towards its left), "left" clockwise. The mean of the two is not a scoop: its start point
-    lies 3.5-9 cm from the duck instead of 11.5-13.5 cm, so the bowl sinks onto the duck.
+    lies 1-4 cm from the duck instead of 11.5-13.5 cm, so the bowl sinks onto the duck.
     It pauses 0-5 steps before sinking and after sinking, and in one demonstration in five it
     lifts too early (a near miss), rises clear of the duck, goes back round the same side and
     comes again; any attempt that lifts without the duck is corrected the same way.
