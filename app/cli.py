@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -18,6 +20,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("app.train", "train a policy on a task's dataset (resumable)"),
     "eval": ("app.evaluate", "evaluate a trained policy; --json prints one JSON object last"),
     "bench": ("app.bench", "measure policy latency and simulation speed on this machine"),
+    "reproduce": (
+        "app.reproduce",
+        "regenerate Table II, the perturbation experiments and the figures (docs/results)",
+    ),
+    "cosine-report": (
+        "app.cosine_report",
+        "the toy cosine experiment: table, results.json and figure (docs/cosine)",
+    ),
 }
 
 
@@ -35,13 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            p.set_defaults(_missing=module_name)
-            continue
+        module = importlib.import_module(module_name)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
@@ -56,13 +60,13 @@ def _is_user_error(exc: BaseException) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
-    if getattr(args, "_missing", None):
-        print(
-            f"diffcontrol {args.command}: not built yet ({args._missing} is missing)",
-            file=sys.stderr,
-        )
-        return 2
+    args.argv = argv[1:]  # the subcommand's own arguments, for the results files it writes
+    if threading.current_thread() is threading.main_thread():
+        # Explicitly: a command started in the background by a non-interactive shell
+        # inherits SIGINT ignored, and Python then leaves it ignored (kill -INT did nothing).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(args._run(args) or 0)
     except Exception as exc:
@@ -71,8 +75,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"diffcontrol {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _close_progress_bars()  # so that the message starts a line of its own
         print(f"diffcontrol {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _close_progress_bars() -> None:
+    """End every progress bar still drawn (one interrupted mid-construction, or never closed)."""
+    tqdm_module = sys.modules.get("tqdm")
+    if tqdm_module is None:
+        return
+    for bar in list(getattr(tqdm_module.tqdm, "_instances", ())):
+        # A bar interrupted during its first draw has no `last_print_t` yet, and its close()
+        # then writes nothing: end its line here.
+        drawn_fully = hasattr(bar, "last_print_t")
+        bar.close()
+        if not drawn_fully and getattr(bar, "fp", None) is not None:
+            bar.fp.write("\n")
 
 
 if __name__ == "__main__":
