@@ -28,7 +28,8 @@ def make(task: str, image_size: int = 96, **options: Any) -> gymnasium.Env:
         task: "duck" (Duck Scoop) or "drum" (Drum Beats).
         image_size: side of the square camera image (96 by default, 224 as in the paper).
         **options: `camera=False` skips rendering (all-zero images);
-            `render_mode="rgb_array"` makes `env.render()` return the camera image.
+            `render_mode="rgb_array"` makes `env.render()` return the camera image;
+            drum only: `target_hits=N` asks for N strikes (1-5, default 3) in every episode.
     """
     if task == "duck":
         from scenes.duck import DuckEnv
@@ -40,7 +41,7 @@ def make(task: str, image_size: int = 96, **options: Any) -> gymnasium.Env:
         env_cls = DrumEnv
     else:
         raise SceneError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
-    allowed = {"camera", "render_mode"}
+    allowed = {"camera", "render_mode"} | ({"target_hits"} if task == "drum" else set())
     unknown = set(options) - allowed
     if unknown:
         raise SceneError(

@@ -125,6 +125,10 @@ class ArmTaskEnv(gymnasium.Env):
     def _target_pos(self) -> np.ndarray:
         raise NotImplementedError
 
+    def _instruction_choices(self) -> tuple[str, ...]:
+        """The paraphrases this episode's instruction is drawn from (at reset)."""
+        return self.config.instructions
+
     # ----------------------------------------------------------------- gymnasium API
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -140,9 +144,8 @@ class ArmTaskEnv(gymnasium.Env):
         data.ctrl[self.act_ids] = q
         self._q_cmd = q.copy()
         self._reset_task(rng)
-        self.instruction = self.config.instructions[
-            int(rng.integers(len(self.config.instructions)))
-        ]
+        choices = self._instruction_choices()
+        self.instruction = choices[int(rng.integers(len(choices)))]
         # The scripted expert draws its own per-episode variation from this seed.
         self.episode_seed = int(rng.integers(2**31))
         self.episode_id += 1

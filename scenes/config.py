@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from scenes.drum_instructions import DEFAULT_COUNT
+from scenes.drum_instructions import TRAINING_INSTRUCTIONS as DRUM_INSTRUCTIONS
 from scenes.errors import SceneError
 
 TASKS = ("duck", "drum")
@@ -29,7 +31,9 @@ class TaskConfig:
         physics_hz: rate of the MuJoCo step (500 Hz).
         default_episodes: how many expert demonstrations `diffcontrol collect` records
             (the paper's Table I: 50 duck, 150 drum).
-        instructions: the natural-language paraphrases, one drawn per episode.
+        instructions: the natural-language paraphrases, one drawn per episode. The drum's
+            are those of its default count (three strikes); every count's, and the held-out
+            phrasings, are in `scenes/drum_instructions.py`.
     """
 
     task: str
@@ -81,18 +85,7 @@ _CONFIGS = {
         control_hz=10.0,
         physics_hz=500.0,
         default_episodes=150,
-        instructions=(
-            "hit the drum three times",
-            "strike the drum three times and stop",
-            "beat the drum exactly three times",
-            "play three beats on the drum",
-            "tap the drum head three times, then rest",
-            "give the drum three hits",
-            "drum three times and then hold still",
-            "hit the drum with the stick three times",
-            "knock on the drum three times",
-            "play the drum: three strikes, no more",
-        ),
+        instructions=DRUM_INSTRUCTIONS[DEFAULT_COUNT],
     ),
 }
 

@@ -1,8 +1,12 @@
-"""Drum Beats: strike the drum exactly three times with a drumstick, then rest.
+"""Drum Beats: strike the drum exactly N times with a drumstick, then rest.
 
 A drum on the table carries a touch sensor over its head. `HitCounter` turns the head force,
-read every physics step, into strikes. Success: exactly three hits, then the stick stays off
-the head and the arm rests for `REST_TIME`; a fourth hit ends the episode as a failure.
+read every physics step, into strikes. Success: exactly `target_hits` hits (1-5, three by
+default: the paper's task), then the stick stays off the head and the arm rests for
+`REST_TIME`; one hit more ends the episode as a failure. The count is the env's
+(`scenes.make("drum", target_hits=N)`) or one episode's (`reset(options={"target_hits": N})`),
+and the episode's instruction is drawn from that count's paraphrases
+(`scenes/drum_instructions.py`).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import numpy as np
 
 from scenes.arm_env import ArmTaskEnv
 from scenes.drum_counter import HitCounter
+from scenes.drum_instructions import DEFAULT_COUNT, TRAINING_INSTRUCTIONS, check_count
 from scenes.tools import drumstick
 from scenes.world import CameraPose, build_world
 
@@ -21,8 +26,8 @@ DRUM_RADIUS = 0.13
 DRUM_HEIGHT = 0.14  # height of the head's top surface above the table (m)
 # Drum centre is drawn uniformly from this box each episode (x, y in metres).
 DRUM_REGION = np.array([[0.46, -0.10], [0.58, 0.10]])
-TARGET_HITS = 3
-REST_TIME = 2.5  # s without touching the head, arm still, after the third hit
+TARGET_HITS = DEFAULT_COUNT  # hits asked for when neither the env nor the reset names a count
+REST_TIME = 2.5  # s without touching the head, arm still, after the last hit
 REST_SPEED = 0.02  # m/s: the TCP counts as resting below this speed
 CAMERA = CameraPose(pos=(0.98, -0.62, 0.52), lookat=(0.52, 0.0, 0.2))
 
@@ -79,8 +84,16 @@ def build_drum_spec() -> mujoco.MjSpec:
     return spec
 
 
+_ORDINALS = ("first", "second", "third", "fourth", "fifth", "sixth")
+
+
 class DrumEnv(ArmTaskEnv):
-    """Drum Beats. info: `hits` (int), `head_force` (N), `success`, `failure`, ...
+    """Drum Beats. info: `hits` (int), `target_hits` (int), `head_force` (N), `success`,
+    `failure`, ...
+
+    Args:
+        target_hits: strikes asked for in every episode (1-5; default 3), unless a reset's
+            `options={"target_hits": N}` asks for another count in that episode.
 
     Reward: 1 on the step that succeeds, 0 otherwise.
     """
@@ -91,9 +104,16 @@ class DrumEnv(ArmTaskEnv):
     reach_radius = 0.82
 
     def __init__(
-        self, image_size: int = 96, camera: bool = True, render_mode: str | None = None
+        self,
+        image_size: int = 96,
+        camera: bool = True,
+        render_mode: str | None = None,
+        target_hits: int = TARGET_HITS,
     ) -> None:
+        self.default_target_hits = check_count(target_hits)
+        self.target_hits = self.default_target_hits
         super().__init__(image_size=image_size, camera=camera, render_mode=render_mode)
+        self.instruction = TRAINING_INSTRUCTIONS[self.target_hits][0]
         self.counter = HitCounter()
         self.drum_mocap = self.model.body_mocapid[self.model.body("drum").id]
         self.touch_adr = self.model.sensor_adr[self.model.sensor("drum_touch").id]
@@ -107,6 +127,18 @@ class DrumEnv(ArmTaskEnv):
     def drum_pos(self) -> np.ndarray:
         """(3,) centre of the drum head's top surface."""
         return self.data.mocap_pos[self.drum_mocap] + np.array([0.0, 0.0, DRUM_HEIGHT])
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """As gymnasium's; `options={"target_hits": N}` asks for N strikes in this episode
+        (the env's count otherwise). The count does not change the scene a seed draws."""
+        count = (options or {}).get("target_hits")
+        self.target_hits = self.default_target_hits if count is None else check_count(count)
+        return super().reset(seed=seed, options=options)
+
+    def _instruction_choices(self) -> tuple[str, ...]:
+        return TRAINING_INSTRUCTIONS[self.target_hits]
 
     def _reset_task(self, rng: np.random.Generator) -> None:
         xy = rng.uniform(DRUM_REGION[0], DRUM_REGION[1])
@@ -129,13 +161,17 @@ class DrumEnv(ArmTaskEnv):
     def _evaluate(self) -> tuple[float, bool, str, dict[str, Any]]:
         hits = self.counter.hits
         resting = np.linalg.norm(self.tcp_velocity()) < REST_SPEED
+        target = self.target_hits
         success = (
-            hits == TARGET_HITS
-            and not self.counter.active
-            and self.quiet_time >= REST_TIME
-            and resting
+            hits == target and not self.counter.active and self.quiet_time >= REST_TIME and resting
         )
-        failure = "fourth hit" if hits > TARGET_HITS else ""
+        # "fourth hit" for the three-strike task, as before counts existed
+        failure = f"{_ORDINALS[target]} hit" if hits > target else ""
         terminated = success or bool(failure)
-        info = {"success": bool(success), "hits": int(hits), "head_force": self.head_force}
+        info = {
+            "success": bool(success),
+            "hits": int(hits),
+            "target_hits": int(target),
+            "head_force": self.head_force,
+        }
         return float(success), terminated, failure, info

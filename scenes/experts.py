@@ -169,13 +169,15 @@ class DuckExpert(_Expert):
 
 
 class DrumExpert(_Expert):
-    """Go to a hover pose over the drum, wait, strike three times, return to the same hover.
+    """Go to a hover pose over the drum, wait, strike N times (the env's `target_hits`),
+    return to the same hover.
 
     Each strike is a V over three steps: halfway down, onto the head, halfway up, then 1-2
-    steps at the hover pose; the strikes are 4-5 steps apart and the three take 11-13 steps
-    from the first stroke down to the last one up, inside one window (W=16). A one-step dip
-    (the first design) was a single-sample spike that the trained U-Nets smoothed into
-    shallow dips missing the head; the V spans three samples.
+    steps at the hover pose; the strikes are 4-5 steps apart and three take 11-13 steps
+    from the first stroke down to the last one up, inside one window (W=16); five take
+    19-23, more than a window. A one-step dip (the first design) was a single-sample spike
+    that the trained U-Nets smoothed into shallow dips missing the head; the V spans three
+    samples.
     The expert counts the hits the drum registered, so a glancing strike is repeated.
     """
 
@@ -209,7 +211,7 @@ class DrumExpert(_Expert):
                 self.phase = "strike"
         if self.phase == "strike":
             if not self.queue:
-                if info.get("hits", 0) >= 3:
+                if info.get("hits", 0) >= self.env.target_hits:
                     self.phase = "rest"
                 else:
                     down = self.hover.copy()

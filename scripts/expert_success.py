@@ -1,8 +1,10 @@
 """Success rate and episode length of the scripted experts over many seeds.
 
     python scripts/expert_success.py [--seeds 100] [--task duck drum] [--quiet-time S]
+                                     [--counts 1,2,3,4,5]
 
-Prints one line per task; the camera is off (it does not change the physics).
+Prints one line per task (per strike count for the drum); the camera is off (it does not
+change the physics).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import time
 import numpy as np
 
 import scenes
+from scenes.drum_instructions import check_count
 
 
 def main() -> None:
@@ -24,9 +27,19 @@ def main() -> None:
         type=float,
         help="drum: the hit counter's quiet time in s (default: the task's, 0.08)",
     )
+    parser.add_argument(
+        "--counts",
+        default="3",
+        help="drum: strike counts to check, comma-separated (default 3, the paper's task)",
+    )
     args = parser.parse_args()
-    for task in args.task:
-        env = scenes.make(task, camera=False)
+    try:
+        counts = [check_count(int(c)) for c in args.counts.split(",")]
+    except ValueError as exc:  # CountError is one
+        parser.error(f"--counts {args.counts!r}: {exc}")
+    runs = [(t, n) for t in args.task for n in (counts if t == "drum" else [None])]
+    for task, count in runs:
+        env = scenes.make(task, camera=False, **({} if count is None else {"target_hits": count}))
         if args.quiet_time is not None and task == "drum":
             env.unwrapped.counter.quiet_time = args.quiet_time
         policy = scenes.expert(env)
@@ -41,11 +54,14 @@ def main() -> None:
                 if terminated or truncated:
                     break
             lengths.append(steps)
-            if not info["success"]:
+            if count is not None and info["success"] and info["hits"] != count:
+                failed.append(f"{seed} (success with {info['hits']} hits)")
+            elif not info["success"]:
                 failed.append(f"{seed} ({info['failure'] or 'no success'})")
         wall = time.perf_counter() - start
+        name = task if count is None else f"{task} N={count}"
         print(
-            f"{task}: {args.seeds - len(failed)}/{args.seeds} seeds succeed; episode length "
+            f"{name}: {args.seeds - len(failed)}/{args.seeds} seeds succeed; episode length "
             f"{np.mean(lengths):.1f} +- {np.std(lengths):.1f} steps (min {min(lengths)}, "
             f"max {max(lengths)}); {wall:.1f} s without camera"
             + (f"; failed seeds: {', '.join(failed)}" if failed else "")
