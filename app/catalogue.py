@@ -168,6 +168,7 @@ class EvalRequest:
         samples: windows sampled per test state (the cosine toy).
         denoising_steps: inference steps of the diffusion methods (None: the checkpoint's).
         progress: show a progress bar.
+        video_dir: write one MP4 per trial into this folder (`app.video`; robot tasks).
     """
 
     trials: int = 25
@@ -178,6 +179,7 @@ class EvalRequest:
     samples: int = 20
     denoising_steps: int | None = None
     progress: bool = True
+    video_dir: str | None = None
 
 
 # ---- tasks -----------------------------------------------------------------------------------
@@ -252,9 +254,9 @@ def _evaluate_robot(info: TaskInfo, executor, req: EvalRequest) -> dict:
 
 
 def _check_cosine(info: TaskInfo, req: EvalRequest) -> None:
-    if req.occlude or req.move_duck or req.instruction:
+    if req.occlude or req.move_duck or req.instruction or req.video_dir:
         raise ValueError(
-            "--occlude, --move-duck and --instruction apply to duck and drum, not cosine."
+            "--occlude, --move-duck, --instruction and --video apply to duck and drum, not cosine."
         )
 
 

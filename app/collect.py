@@ -1,6 +1,7 @@
 """`diffcontrol collect`: record scripted-expert demonstrations into a zarr dataset.
 
     diffcontrol collect --task duck --episodes 50 --out data/duck.zarr
+    diffcontrol collect --task drum --counts 1,2,3,4,5 --episodes 300 --out data/drum_counts.zarr
 
 Defaults follow the paper's Table I (50 duck, 150 drum episodes). Interrupted collections
 keep their whole episodes; running the same command again resumes them.
@@ -32,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(5-40) for 10 steps or more while the expert acts on the true state; recorded per "
         "frame in data/occluded (default: 0.5 duck, 0 drum)",
     )
+    parser.add_argument(
+        "--counts",
+        help="drum: strike counts, comma-separated (e.g. 1,2,3,4,5), taken in turn episode by "
+        "episode, each episode's instruction drawn from its count's paraphrases; recorded in "
+        "meta/target_hits (default: 3, the paper's task)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -61,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
         image_size=args.image_size,
         progress=not args.no_progress,
         occlusion_fraction=args.occlusion_fraction,
+        counts=_counts(args.task, args.counts),
     )
     skipped = f", {len(result.skipped_seeds)} failed seeds skipped" if result.skipped_seeds else ""
     print(
@@ -68,3 +76,21 @@ def run(args: argparse.Namespace) -> int:
         f"({result.new_episodes} new{skipped})"
     )
     return 0
+
+
+def _counts(task: str, text: str | None) -> tuple[int, ...] | None:
+    """--counts "1,2,3" as (1, 2, 3); one line for anything else."""
+    from app.cli import CliError
+    from scenes.drum_instructions import CountError, check_count
+
+    if text is None:
+        return None
+    if task != "drum":
+        raise CliError(f"--counts applies to the drum, not the {task}.")
+    try:
+        return tuple(check_count(int(c)) for c in text.split(","))
+    except (ValueError, CountError):
+        raise CliError(
+            f"--counts should be strike counts from 1 to 5, comma-separated (e.g. 1,2,3,4,5), "
+            f"got {text!r}."
+        ) from None

@@ -60,6 +60,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--steps", type=int, dest="old_steps", help=argparse.SUPPRESS)
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--video",
+        metavar="DIR",
+        help="duck/drum: write one MP4 per trial into DIR (the policy camera beside a view of "
+        "the scene, the blocked camera and a duck move marked on a timeline)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
@@ -84,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         samples=args.samples,
         denoising_steps=args.denoising_steps,
         progress=not args.no_progress,
+        video_dir=args.video,
     )
     try:
         info.check_request(info, request)

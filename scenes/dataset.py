@@ -9,6 +9,7 @@
     meta/instruction  (E,) str             the episode's instruction
     meta/seed         (E,) int64           the env seed that reproduces the episode
     meta/strategy     (E,) str             the expert's way of doing it ("left"/"right"; "")
+    meta/target_hits  (E,) int64           drum only: the strikes the episode was asked for
     attrs: task, image_size, format
 
 Rows are concatenated over episodes. An episode is written data first, then its
@@ -22,11 +23,18 @@ Occlusion (`occlusion_fraction`): that share of the episodes, drawn per seed, ha
 occluder board in front of the camera from a control step in `OCCLUSION_START` for at least
 `OCCLUSION_MIN_STEPS` steps (often to the end), while the expert goes on acting on the true
 state; the policies can learn to carry on through a blocked view.
+
+Strike counts (drum, `counts`): the i-th episode of the dataset is asked for
+`counts[i % len(counts)]` strikes, so every count gets the same number of demonstrations, and
+its instruction is drawn from that count's training paraphrases. The counts are stored in the
+attribute "counts" and a resumed collection must use the same ones. A drum dataset from before
+counts existed gains `meta/target_hits` filled with 3 on resume (all of its episodes were
+three-strike ones).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +43,7 @@ import numpy as np
 import zarr
 
 from scenes.config import task_config
+from scenes.drum_instructions import DEFAULT_COUNT, CountError, check_count
 from scenes.errors import DatasetError
 
 FORMAT = "diffcontrol-replay-v1"
@@ -48,6 +57,7 @@ OCCLUSION_MIN_STEPS = 10
 # A demonstration that fails (rare) is skipped and the next seed is tried, up to this many
 # failures in a row before the collection gives up.
 MAX_FAILURES_IN_A_ROW = 20
+COUNT_KEY = "target_hits"  # per-episode strike count, drum datasets only
 
 
 @dataclass
@@ -139,6 +149,8 @@ def open_for_writing(path: str | Path, task: str, image_size: int) -> zarr.Group
     group.create_array("meta/instruction", shape=(0,), dtype=str, chunks=(1024,))
     group.create_array("meta/seed", shape=(0,), dtype="int64", chunks=(1024,))
     group.create_array("meta/strategy", shape=(0,), dtype=str, chunks=(1024,))
+    if task == "drum":
+        group.create_array(f"meta/{COUNT_KEY}", shape=(0,), dtype="int64", chunks=(1024,))
     group.create_array("meta/episode_ends", shape=(0,), dtype="int64", chunks=(1024,))
     return group
 
@@ -153,6 +165,11 @@ def _add_missing_keys(group: zarr.Group, rows: int, count: int) -> None:
         arr = group.create_array("meta/strategy", shape=(count,), dtype=str, chunks=(1024,))
         if count:
             arr[:] = np.array([""] * count)
+    if group.attrs.get("task") == "drum" and f"meta/{COUNT_KEY}" not in group:
+        # every drum episode recorded before counts existed was a three-strike one
+        arr = group.create_array(f"meta/{COUNT_KEY}", shape=(count,), dtype="int64", chunks=(1024,))
+        if count:
+            arr[:] = np.full(count, DEFAULT_COUNT, np.int64)
 
 
 def _truncate_to_whole_episodes(group: zarr.Group) -> None:
@@ -166,7 +183,8 @@ def _truncate_to_whole_episodes(group: zarr.Group) -> None:
         arr = group[f"data/{key}"]
         if arr.shape[0] != rows:
             arr.resize((rows, *arr.shape[1:]))
-    for key in (*META_KEYS, "episode_ends"):
+    counted = (COUNT_KEY,) if f"meta/{COUNT_KEY}" in group else ()
+    for key in (*META_KEYS, *counted, "episode_ends"):
         arr = group[f"meta/{key}"]
         if arr.shape[0] != count:
             arr.resize((count,))
@@ -175,7 +193,8 @@ def _truncate_to_whole_episodes(group: zarr.Group) -> None:
 def append_episode(group: zarr.Group, episode: dict[str, Any]) -> None:
     """Append one episode: `image` (T, H, W, 3), `action`/`ee_pose` (T, 7), `target_pos`
     (T, 3), optionally `occluded` (T,) (default: none) and `strategy` (str, default ""),
-    `instruction` (str), `seed` (int). `meta/episode_ends` is written last."""
+    `instruction` (str), `seed` (int), and for a drum dataset `target_hits` (int, default 3).
+    `meta/episode_ends` is written last."""
     ends = group["meta/episode_ends"]
     start = int(ends[-1]) if ends.shape[0] else 0
     steps = len(episode["action"])
@@ -186,11 +205,14 @@ def append_episode(group: zarr.Group, episode: dict[str, Any]) -> None:
         arr.resize((start + steps, *arr.shape[1:]))
         arr[start:] = values.astype(arr.dtype)
     count = ends.shape[0]
-    for key, value in (
+    meta = [
         ("instruction", np.array([episode["instruction"]])),
         ("seed", np.array([episode["seed"]], dtype=np.int64)),
         ("strategy", np.array([episode.get("strategy", "")])),
-    ):
+    ]
+    if f"meta/{COUNT_KEY}" in group:
+        meta.append((COUNT_KEY, np.array([episode.get(COUNT_KEY, DEFAULT_COUNT)], np.int64)))
+    for key, value in meta:
         arr = group[f"meta/{key}"]
         arr.resize((count + 1,))
         arr[count:] = value
@@ -210,9 +232,14 @@ def occlusion_interval(seed: int, fraction: float, max_steps: int) -> tuple[int,
 
 
 def record_episode(
-    env: Any, policy: Callable, seed: int, occlusion: tuple[int, int] | None = None
+    env: Any,
+    policy: Callable,
+    seed: int,
+    occlusion: tuple[int, int] | None = None,
+    options: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], dict]:
-    """Run one expert episode from `env.reset(seed=seed)`; returns (episode arrays, last info).
+    """Run one expert episode from `env.reset(seed=seed, options=options)`; returns (episode
+    arrays, last info). `options` may ask the drum for `{"target_hits": N}` strikes.
 
     `occlusion` (start, end): the image observed at steps start..end-1 is rendered with the
     occluder in front of the camera; the expert acts on the true state all the same. The
@@ -223,7 +250,7 @@ def record_episode(
     unwrapped.set_occluded(blocked(0))  # the occluder survives reset: the frame of step 0
     frames: dict[str, list] = {k: [] for k in FRAME_KEYS}
     try:
-        obs, info = env.reset(seed=seed)
+        obs, info = env.reset(seed=seed, options=options)
         step = 0
         while True:
             action = policy(obs, info)
@@ -244,7 +271,39 @@ def record_episode(
     episode["instruction"] = unwrapped.instruction
     episode["seed"] = seed
     episode["strategy"] = policy.strategy
+    if COUNT_KEY in info:
+        episode[COUNT_KEY] = int(info[COUNT_KEY])
     return episode, info
+
+
+def _strike_counts(task: str, counts: Sequence[int] | None) -> tuple[int, ...]:
+    """The drum's strike counts as a tuple (default: 3 only); () for the duck."""
+    if task != "drum":
+        if counts is not None:
+            raise DatasetError(f"--counts applies to the drum, not the {task}.")
+        return ()
+    try:
+        return tuple(check_count(c) for c in (counts or (DEFAULT_COUNT,)))
+    except CountError as exc:
+        raise DatasetError(f"--counts: {exc}") from None
+
+
+def _check_counts(group: zarr.Group, counts: tuple[int, ...], done: int, out: str | Path) -> None:
+    """A drum dataset is resumed with the counts it was begun with (attribute "counts"; a
+    store from before counts existed: 3); a new one records them."""
+    if not counts:
+        return
+    stored = group.attrs.get("counts")
+    if stored is None and done:
+        stored = [DEFAULT_COUNT]
+    if stored is None:
+        group.attrs["counts"] = list(counts)
+    elif tuple(stored) != counts:
+        began = ",".join(str(c) for c in stored)
+        raise DatasetError(
+            f"--out {out} was collected with --counts {began}; resume it with --counts {began} "
+            "or choose another path."
+        )
 
 
 def collect(
@@ -256,6 +315,7 @@ def collect(
     progress: bool = True,
     on_episode: Callable[[int], None] | None = None,
     occlusion_fraction: float | None = None,
+    counts: Sequence[int] | None = None,
 ) -> CollectResult:
     """Record successful expert demonstrations until the dataset holds `episodes` of them.
 
@@ -263,6 +323,7 @@ def collect(
     recorded seed. `on_episode(count)` is called after each episode is stored.
     `occlusion_fraction`: the share of episodes with the view blocked for a while (see
     `occlusion_interval`; default `DEFAULT_OCCLUSION_FRACTION[task]`).
+    `counts` (drum): the strike counts, taken in turn episode by episode (default: 3 only).
     """
     from scenes import expert, make
 
@@ -275,9 +336,11 @@ def collect(
         raise DatasetError(
             f"--occlusion-fraction must be between 0 and 1, got {occlusion_fraction}."
         )
+    counts = _strike_counts(task, counts)
     group = open_for_writing(out, task, image_size)
     done = group["meta/episode_ends"].shape[0]
     next_seed = int(group["meta/seed"][-1]) + 1 if done else seed
+    _check_counts(group, counts, done, out)
     env = make(task, image_size=image_size)
     policy = expert(env)
     skipped: list[int] = []
@@ -291,7 +354,8 @@ def collect(
     try:
         while done < episodes:
             occlusion = occlusion_interval(next_seed, occlusion_fraction, config.max_episode_steps)
-            episode, info = record_episode(env, policy, next_seed, occlusion)
+            options = {COUNT_KEY: counts[done % len(counts)]} if counts else None
+            episode, info = record_episode(env, policy, next_seed, occlusion, options)
             if info["success"]:
                 append_episode(group, episode)
                 done += 1
