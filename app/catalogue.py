@@ -169,6 +169,9 @@ class EvalRequest:
         denoising_steps: inference steps of the diffusion methods (None: the checkpoint's).
         progress: show a progress bar.
         video_dir: write one MP4 per trial into this folder (`app.video`; robot tasks).
+        count: drum: the strikes every trial asks for (1-5; None: the env's default, 3),
+            each trial's instruction drawn from that count's paraphrases unless `instruction`
+            is given (whose count it must be: `app.evaluate` reads it from the text).
     """
 
     trials: int = 25
@@ -180,6 +183,7 @@ class EvalRequest:
     denoising_steps: int | None = None
     progress: bool = True
     video_dir: str | None = None
+    count: int | None = None
 
 
 # ---- tasks -----------------------------------------------------------------------------------
@@ -245,6 +249,8 @@ class TaskInfo:
 def _check_robot(info: TaskInfo, req: EvalRequest) -> None:
     if req.move_duck and not info.movable_duck:
         raise ValueError(f"--move-duck applies to the duck task, not {info.name}.")
+    if req.count is not None and info.name != "drum":
+        raise ValueError(f"--count (strikes) applies to the drum task, not {info.name}.")
 
 
 def _evaluate_robot(info: TaskInfo, executor, req: EvalRequest) -> dict:
@@ -254,9 +260,10 @@ def _evaluate_robot(info: TaskInfo, executor, req: EvalRequest) -> dict:
 
 
 def _check_cosine(info: TaskInfo, req: EvalRequest) -> None:
-    if req.occlude or req.move_duck or req.instruction or req.video_dir:
+    if req.occlude or req.move_duck or req.instruction or req.video_dir or req.count:
         raise ValueError(
-            "--occlude, --move-duck, --instruction and --video apply to duck and drum, not cosine."
+            "--occlude, --move-duck, --instruction, --count and --video apply to duck and drum, "
+            "not cosine."
         )
 
 

@@ -51,7 +51,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "random free spot (seeded per trial)",
     )
     p.add_argument(
-        "--instruction", help="duck/drum: instruction text (default: each episode's own)"
+        "--instruction",
+        help="duck/drum: instruction text (default: each episode's own); on the drum its "
+        "number sets the strikes asked for",
+    )
+    p.add_argument(
+        "--count",
+        type=int,
+        help="drum: strikes every trial asks for, 1-5 (default 3, Table II's task); each "
+        "trial's instruction is drawn from that count's paraphrases",
     )
     p.add_argument(
         "--denoising-steps",
@@ -91,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         denoising_steps=args.denoising_steps,
         progress=not args.no_progress,
         video_dir=args.video,
+        count=_strike_count(args),
     )
     try:
         info.check_request(info, request)
@@ -121,6 +130,25 @@ def run(args: argparse.Namespace) -> int:
             )
     sys.stdout.flush()
     return 0
+
+
+def _strike_count(args: argparse.Namespace) -> int | None:
+    """--count, or on the drum the count --instruction names (the two must agree)."""
+    from scenes.drum_instructions import CountError, check_count, parse_hit_count
+
+    try:
+        count = None if args.count is None else check_count(args.count)
+        if args.task != "drum" or args.instruction is None:
+            return count  # check_request refuses --count off the drum
+        said = parse_hit_count(args.instruction)
+    except CountError as exc:
+        raise CliError(str(exc)) from None
+    if count is not None and count != said:
+        raise CliError(
+            f"--count {count} and --instruction {args.instruction!r} ({said} strikes) "
+            "disagree; give one of them."
+        )
+    return said
 
 
 def _check_instruction(task: str, text: str) -> None:

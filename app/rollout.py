@@ -58,9 +58,11 @@ def evaluate_task(
     protocol = info.protocol
     size = image_size or executor.config.image_size or 96
     driver = PolicyDriver(executor, SamplerSettings(denoising_steps=request.denoising_steps))
+    # the drum's strike count (scenes.make's target_hits); none: the env's default, 3
+    options = {} if request.count is None else {"target_hits": request.count}
     perturbations = protocol.perturbations(occlude=request.occlude, move_duck=request.move_duck)
     results = run_episodes(
-        lambda: info.make_env(image_size=size),
+        lambda: info.make_env(image_size=size, **options),
         driver,
         protocol.seeds(request.seed, request.trials),
         instruction=request.instruction,
@@ -71,6 +73,8 @@ def evaluate_task(
     metrics = summarize(results)
     metrics["occluded_from_step"] = protocol.occlude_from_step if request.occlude else None
     metrics["duck_moved_at_step"] = protocol.move_duck_at_step if request.move_duck else None
+    if request.count is not None:
+        metrics["target_hits"] = request.count
     if request.move_duck:
         moves = [p for r in results for p in r.perturbations if p["kind"] == "move_duck"]
         metrics["duck_moves_cm"] = [
