@@ -60,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
     fraction = args.occlusion_fraction
     if fraction is not None and not 0.0 <= fraction <= 1.0:
         raise CliError(f"--occlusion-fraction must be between 0 and 1, got {fraction}.")
+    counts = _counts(args.task, args.counts)
     result = collect(
         args.task,
         episodes,
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         image_size=args.image_size,
         progress=not args.no_progress,
         occlusion_fraction=args.occlusion_fraction,
-        counts=_counts(args.task, args.counts),
+        counts=counts,
     )
     skipped = f", {len(result.skipped_seeds)} failed seeds skipped" if result.skipped_seeds else ""
     print(
