@@ -18,8 +18,15 @@ def assets_dir() -> Path:
     return Path(os.environ.get("DIFFCONTROL_ASSETS", REPO_ASSETS))
 
 
+#: BID has no checkpoint of its own: it decodes the task's Diffusion Policy, and the weak model
+#: of its forward contrast is an earlier checkpoint of that training run, in `<that dir>/early/`
+#: (without one, forward contrast is off: backward coherence alone).
+CHECKPOINT_OF = {"bid": "diffusion_policy"}
+BID_WEAK_DIR = "early"
+
+
 def checkpoint_dir(task: str, method: str) -> Path:
-    return assets_dir() / "checkpoints" / task / method
+    return assets_dir() / "checkpoints" / task / CHECKPOINT_OF.get(method, method)
 
 
 def available_methods(task: str) -> dict[str, str | None]:
@@ -38,7 +45,7 @@ def available_methods(task: str) -> dict[str, str | None]:
         except CheckpointError as exc:
             out[method] = str(exc)
             continue
-        if meta["method"] != method or meta["task"] != task:
+        if meta["method"] != CHECKPOINT_OF.get(method, method) or meta["task"] != task:
             out[method] = f"{path} holds {meta['method']} for {meta['task']}"
             continue
         out[method] = None
@@ -60,5 +67,13 @@ def load_executor(
     from policy.runner import WindowExecutor
 
     path = Path(checkpoint) if checkpoint is not None else checkpoint_dir(task, method)
-    policy = load_checkpoint(path, method=method, task=task, device=device)
+    if method == "bid":
+        from policy.bid import BidOptions, load_bid
+
+        weak = path / BID_WEAK_DIR
+        weak = weak if weak.exists() else None
+        options = BidOptions(forward_contrast=weak is not None)
+        policy = load_bid(path, weak, options, task=task, device=device)
+    else:
+        policy = load_checkpoint(path, method=method, task=task, device=device)
     return WindowExecutor(policy, device=device, seed=seed)

@@ -20,18 +20,22 @@ distance - negative distance. At an episode's first window there is no previous 
 forward contrast on, the pick is by forward contrast over all N; with it off, BID is plain
 sampling (one window from the policy, as the reference's coherence sampler does).
 
-Distances are measured on actions normalised to [-1, 1] by the policy's own statistics (the
-reference measured Push-T's pixel actions raw; here positions in metres and angles in radians
-share a window, so raw L2 would be dominated by whichever unit is larger).
+Distances are L2 over the raw action vector (positions in metres, angles in radians, the
+gripper), as the reference measures them on every task, robomimic's pose actions included.
+(Normalised units were tried first: min-max scaling blows up the drum's nearly constant roll,
+pitch and yaw, whose sampling noise then outweighed the strike's z; a 3-trial smoke run
+hovered without a hit, and the reference's raw units replaced them before any measurement.)
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
 
 from policy.base import Policy
+from policy.config import PolicyConfig
 from policy.errors import ConfigError
 
 
@@ -69,14 +73,14 @@ class BidOptions:
 
 @dataclass
 class BidDecision:
-    """What BID saw and chose at its last call (for display; B = batch, N = candidates).
+    """What BID saw and chose at its last call (for display; B = decisions, N = candidates;
+    N = 1 at a first window without forward contrast, which is plain sampling).
 
     Attributes:
         candidates: (B, N, W, A) raw units, the strong policy's samples in the order drawn.
         weak: (B, N, W, A) raw units, the weak policy's samples, or None.
         order: (B, N) candidate indices ranked: the chosen one first, then the other kept ones
-            by score, then the rest by backward distance. `sample` returns windows in this
-            order.
+            by score, then the rest by backward distance.
         kept: (B, K) indices of the candidates kept by backward coherence (all N, in rank
             order, when there was no previous window).
         backward: (B, N) weighted distance to the previous window, or None at the first window.
@@ -96,7 +100,7 @@ class BidDecision:
         return self.order[:, 0]
 
 
-# ---- the two criteria (tensors in normalised units) --------------------------------------
+# ---- the two criteria (tensors in raw action units) ---------------------------------------
 def window_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Mean over steps of the per-step L2 distance: a (..., T, A), b (..., T, A) -> (...)."""
     return torch.linalg.vector_norm(a - b, dim=-1).mean(-1)
@@ -157,12 +161,27 @@ class BidPolicy(Policy):
 
     uses_history = True
     stochastic = True
+    options_class = BidOptions
 
     def __init__(
         self, strong: Policy, weak: Policy | None = None, options: BidOptions | None = None
     ) -> None:
-        super().__init__(strong.config)
-        self.options = options or BidOptions()
+        if isinstance(strong, PolicyConfig):
+            raise ConfigError(
+                "BID has no weights of its own: build it around a trained Diffusion Policy "
+                "(policy.bid.load_bid(checkpoint, weak_checkpoint, options))."
+            )
+        options = options or BidOptions()
+        # The base's config, renamed: BID sees, predicts and executes exactly what it does.
+        config = PolicyConfig.from_dict(
+            {
+                **strong.config.to_dict(),
+                "method": "bid",
+                "method_options": dataclasses.asdict(options),
+            }
+        )
+        super().__init__(config)
+        self.options = options
         if weak is not None:
             for name in ("window", "action_dim", "execution_horizon"):
                 if getattr(weak.config, name) != getattr(strong.config, name):
@@ -173,7 +192,7 @@ class BidPolicy(Policy):
                     )
         self.strong = strong
         self.weak = weak
-        # One set of statistics: distances are measured in the strong policy's units.
+        # The statistics of a BID policy are its Diffusion Policy's.
         self.action_normalizer = strong.action_normalizer
         self.state_normalizer = strong.state_normalizer
         self.last_decision: BidDecision | None = None
@@ -190,61 +209,79 @@ class BidPolicy(Policy):
         generator: torch.Generator | None = None,
         **kwargs,
     ) -> torch.Tensor:
-        """(B, num_samples, W, A) raw units: the chosen window first, then the other
-        candidates as BID ranks them (`last_decision` holds all of it).
+        """(B, num_samples, W, A) raw units: `num_samples` independent BID decisions per
+        observation, each the window BID executes out of its own N candidates (so that, as for
+        every method, the samples show what the policy might do).
 
-        BID decides among max(N, num_samples) candidates. `kwargs` (steps, sampler) go to the
-        policy's own sampler, for the strong and the weak model alike.
+        `last_decision` keeps the candidates, the ranking and the scores of this call's
+        decisions, row b * num_samples + j for decision j of observation b. `kwargs` (steps,
+        sampler) go to the policy's own sampler, for the strong and the weak model alike.
         """
-        opts = self.options
         if num_samples < 1:
             raise ConfigError(f"`num_samples` should be at least 1. Got num_samples={num_samples}.")
+        b = self.check_batch(obs, need_action=False)
+        if prev_action is not None:
+            self.check_prev_action(prev_action, b)
+        if num_samples > 1:
+            obs = {k: v.repeat_interleave(num_samples, 0) for k, v in obs.items()}
+            if prev_action is not None:
+                prev_action = prev_action.repeat_interleave(num_samples, 0)
+        chosen = self.decide(obs, prev_action, generator, **kwargs)
+        return chosen.reshape(b, num_samples, *chosen.shape[1:])
+
+    @torch.no_grad()
+    def decide(
+        self,
+        obs: dict[str, torch.Tensor],
+        prev_action: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        **kwargs,
+    ) -> torch.Tensor:
+        """(B, W, A): one decision per observation; sets `last_decision`.
+
+        prev_action: (B, W, A) raw units, the window executed from h steps ago, or None.
+        """
+        opts = self.options
         if prev_action is None and not opts.forward_contrast:
             # No history and no forward criterion: nothing to choose by.
-            windows = self.strong.sample(obs, num_samples, None, generator, **kwargs)
-            b, n = windows.shape[:2]
-            order = torch.arange(n).expand(b, n)
+            windows = self.strong.sample(obs, 1, None, generator, **kwargs)
+            b = windows.shape[0]
+            order = torch.zeros(b, 1, dtype=torch.long)
             self.last_decision = BidDecision(
-                windows, None, order, order, None, torch.zeros(b, n, dtype=windows.dtype)
+                windows, None, order, order, None, torch.zeros(b, 1, dtype=windows.dtype)
             )
-            return windows
-        n = max(opts.candidates, num_samples)
+            return windows[:, 0]
+        n = opts.candidates
         candidates = self.strong.sample(obs, n, None, generator, **kwargs)
         b = candidates.shape[0]
         weak = None
         if opts.forward_contrast and self.weak is not None:
             weak = self.weak.sample(obs, n, None, generator, **kwargs)
-        norm = self.action_normalizer.normalize
-        strong_n = norm(candidates)
-        weak_n = None if weak is None else norm(weak)
         rows = torch.arange(b)[:, None]
-        backward = None
+        backward, weak_kept = None, weak
         if prev_action is None:
             kept = torch.arange(n).expand(b, n)
         else:
-            self.check_prev_action(prev_action, b)
-            prev_n = norm(prev_action)
             h = self.config.execution_horizon
-            backward = backward_coherence(strong_n, prev_n, h, opts.beta)
+            backward = backward_coherence(candidates, prev_action, h, opts.beta)
             kept = backward.argsort(dim=1)[:, : opts.keep]
-            if weak_n is not None:
-                weak_back = backward_coherence(weak_n, prev_n, h, opts.beta)
-                weak_n = weak_n[rows, weak_back.argsort(dim=1)[:, : opts.keep]]
+            if weak is not None:
+                weak_back = backward_coherence(weak, prev_action, h, opts.beta)
+                weak_kept = weak[rows, weak_back.argsort(dim=1)[:, : opts.keep]]
         score_kept = backward[rows, kept] if backward is not None else torch.zeros(kept.shape)
         if opts.forward_contrast:
-            score_kept = score_kept + forward_contrast(strong_n[rows, kept], weak_n)
+            score_kept = score_kept + forward_contrast(candidates[rows, kept], weak_kept)
         rank = score_kept.argsort(dim=1)
         kept = kept[rows, rank]
-        score = torch.full((b, n), float("inf"), dtype=strong_n.dtype)
+        score = torch.full((b, n), float("inf"), dtype=candidates.dtype)
         score[rows, kept] = score_kept[rows, rank]
+        order = kept
         if backward is not None:
             # The candidates not kept follow the kept ones, closest to the previous window first.
             rest = torch.where(torch.isinf(score), backward, torch.full_like(backward, torch.inf))
             order = torch.cat([kept, rest.argsort(dim=1)[:, : n - kept.shape[1]]], dim=1)
-        else:
-            order = kept
         self.last_decision = BidDecision(candidates, weak, order, kept, backward, score)
-        return candidates[rows, order[:, :num_samples]]
+        return candidates[torch.arange(b), order[:, 0]]
 
 
 def load_bid(

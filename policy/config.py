@@ -14,7 +14,7 @@ from typing import Any
 
 from policy.errors import ConfigError
 
-METHODS = ("diff_control", "diffusion_policy", "image_bc", "modattn", "bcz_lstm")
+METHODS = ("diff_control", "diffusion_policy", "image_bc", "modattn", "bcz_lstm", "bid")
 TASKS = ("cosine", "duck", "drum")
 
 

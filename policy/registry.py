@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 from policy.base import Policy
 from policy.bcz_lstm import BCZLSTMPolicy
+from policy.bid import BidPolicy
 from policy.config import METHODS, PolicyConfig
 from policy.diff_control import DiffControlPolicy
 from policy.diffusion_policy import DiffusionPolicy
@@ -61,6 +62,8 @@ SPECS: dict[str, MethodSpec] = {
         MethodSpec("image_bc", ImageBCPolicy, needs_image=True),
         MethodSpec("modattn", ModAttnPolicy, needs_image=True),
         MethodSpec("bcz_lstm", BCZLSTMPolicy, needs_image=True),
+        # BID decodes a trained Diffusion Policy; it has no weights or training of its own.
+        MethodSpec("bid", BidPolicy),
     )
 }
 assert tuple(SPECS) == METHODS, "policy.config.METHODS and the registry disagree"

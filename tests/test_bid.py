@@ -21,7 +21,7 @@ class FixedSamples(Policy):
 
     def __init__(self, candidates: np.ndarray) -> None:
         super().__init__(tiny_config(window=W, horizon=H))
-        # Statistics [-1, 1]: normalised units equal raw units, so distances are easy to state.
+        # Statistics [-1, 1] (BID measures raw units; the normaliser is never used on them).
         self.fit_normalizers(np.array([[-1.0], [1.0]]), np.array([[-1.0], [1.0]]))
         self.candidates = torch.as_tensor(candidates, dtype=torch.float32)
 
@@ -74,10 +74,10 @@ def test_the_chosen_window_is_the_candidate_closest_to_the_previous_window():
 def test_only_the_k_closest_candidates_are_kept_and_the_rest_follow_them():
     candidates = [candidate([d] * 4) for d in (0.4, 0.1, 0.3, 0.2, 0.5)]
     policy = bid(candidates, keep=2, forward_contrast=False)
-    windows = policy.sample(OBS, num_samples=5, prev_action=prev_window())
+    chosen = policy.sample(OBS, prev_action=prev_window())[0, 0]
+    assert torch.equal(chosen, torch.as_tensor(candidates[1]))
     assert policy.last_decision.kept[0].tolist() == [1, 3]
     assert policy.last_decision.order[0].tolist() == [1, 3, 2, 0, 4]
-    assert torch.equal(windows[0], torch.as_tensor(np.stack(candidates))[[1, 3, 2, 0, 4]])
     assert torch.isinf(policy.last_decision.score[0, [0, 2, 4]]).all()
 
 
@@ -144,19 +144,30 @@ def test_bid_runs_in_the_window_executor_reproducibly_and_keeps_what_it_chose():
         ex = WindowExecutor(BidPolicy(strong, weak, BidOptions(candidates=6, keep=3)), seed=9)
         out = []
         for _ in range(3):
-            actions = ex.act(obs, num_samples=6)
+            actions = ex.act(obs)
             decision = ex.policy.last_decision
             chosen = decision.candidates[0, decision.chosen[0]].numpy()
             assert np.array_equal(ex.last_window, chosen)
             assert np.array_equal(actions, chosen[:H])
-            assert ex.last_samples.shape == (6, W, 1)  # all candidates, the chosen one first
-            assert decision.weak.shape == (1, 6, W, 1)
+            assert decision.candidates.shape == decision.weak.shape == (1, 6, W, 1)
             out.append((actions, decision.order.clone()))
         return out
 
     first, again = episode(), episode()
     for (a1, o1), (a2, o2) in zip(first, again, strict=True):
         assert np.array_equal(a1, a2) and torch.equal(o1, o2)
+
+
+def test_several_samples_are_independent_decisions_each_among_its_own_candidates():
+    policy = BidPolicy(tiny_policy(seed=1), None, BidOptions(candidates=6, keep=3))
+    g = torch.Generator().manual_seed(0)
+    windows = policy.sample(OBS, num_samples=4, prev_action=prev_window(0.3), generator=g)
+    assert windows.shape == (1, 4, W, 1)
+    decision = policy.last_decision
+    assert decision.candidates.shape == (4, 6, W, 1)
+    for j in range(4):
+        assert torch.equal(windows[0, j], decision.candidates[j, decision.chosen[j]])
+    assert not torch.equal(windows[0, 0], windows[0, 1])
 
 
 @pytest.mark.parametrize(
