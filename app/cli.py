@@ -27,6 +27,22 @@ class CliError(Exception):
     """A bad input the user can fix; printed as one line, exit status 2."""
 
 
+# Seeds feed numpy, gymnasium and torch generators, which take non-negative integers below
+# 2**64; 32 bits leave room for the offsets commands add (evaluation seeds are 10000 + s + i).
+SEED_LIMIT = 2**32
+
+
+def seed_type(text: str) -> int:
+    """argparse `type=` for a --seed: a whole number in [0, 2**32)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"should be a whole number, got {text!r}") from None
+    if not 0 <= value < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"should be between 0 and {SEED_LIMIT - 1}, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="diffcontrol",

@@ -10,6 +10,10 @@ keep their whole episodes; running the same command again resumes them.
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
+
+from app.cli import seed_type
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,7 +25,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="episodes the dataset should hold (default: 50 duck, 150 drum)",
     )
     parser.add_argument("--out", required=True, help="dataset path (a .zarr folder)")
-    parser.add_argument("--seed", type=int, default=0, help="first env seed (default 0)")
+    parser.add_argument(
+        "--seed",
+        type=seed_type,
+        default=0,
+        help="first env seed (default 0); a resumed collection must use the one it began with",
+    )
     parser.add_argument(
         "--image-size", type=int, default=96, help="camera image side in pixels (96; 224)"
     )
@@ -61,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     if fraction is not None and not 0.0 <= fraction <= 1.0:
         raise CliError(f"--occlusion-fraction must be between 0 and 1, got {fraction}.")
     counts = _counts(args.task, args.counts)
+    _check_writable(Path(args.out))
     result = collect(
         args.task,
         episodes,
@@ -95,3 +105,16 @@ def _counts(task: str, text: str | None) -> tuple[int, ...] | None:
             f"--counts should be strike counts from 1 to 5, comma-separated (e.g. 1,2,3,4,5), "
             f"got {text!r}."
         ) from None
+
+
+def _check_writable(out: Path) -> None:
+    """One line, not a traceback from zarr, for an --out that cannot be written."""
+    from app.cli import CliError
+
+    try:
+        if not out.exists():
+            out.mkdir(parents=True)
+    except OSError as exc:
+        raise CliError(f"cannot create --out {out}: {exc.strerror or exc}") from None
+    if out.is_dir() and not os.access(out, os.W_OK):
+        raise CliError(f"--out {out} is not writable.")

@@ -13,7 +13,7 @@ import argparse
 import json
 import sys
 
-from app.cli import CliError
+from app.cli import CliError, seed_type
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=20, help="cosine: windows sampled per test state")
     p.add_argument(
         "--seed",
-        type=int,
+        type=seed_type,
         default=0,
         help=f"episode seeds are {PROTOCOL.seed_offset} + SEED + i (default 0)",
     )

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from app.cli import CliError
+from app.cli import CliError, seed_type
 
 TASKS = ("cosine", "duck", "drum")
 METHODS = ("diff_control", "diffusion_policy", "image_bc", "modattn", "bcz_lstm")
@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--episodes", type=int, default=200, help="cosine only: trajectories to generate"
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_type, default=0)
     p.add_argument(
         "--overwrite",
         action="store_true",

@@ -276,6 +276,21 @@ def record_episode(
     return episode, info
 
 
+def _check_first_seed(group: zarr.Group, done: int, seed: int, out: str | Path) -> None:
+    """A resumed collection must use the --seed it started with (attrs "seed"; older stores:
+    the first recorded episode's seed); a new one records it."""
+    first = group.attrs.get("seed")
+    if first is None and done:
+        first = int(group["meta/seed"][0])
+    if first is None:
+        group.attrs["seed"] = int(seed)
+    elif int(first) != seed:
+        raise DatasetError(
+            f"--out {out} was collected from --seed {first}; resume it with --seed {first} "
+            f"or choose another path for --seed {seed}."
+        )
+
+
 def _strike_counts(task: str, counts: Sequence[int] | None) -> tuple[int, ...]:
     """The drum's strike counts as a tuple (default: 3 only); () for the duck."""
     if task != "drum":
@@ -339,6 +354,7 @@ def collect(
     counts = _strike_counts(task, counts)
     group = open_for_writing(out, task, image_size)
     done = group["meta/episode_ends"].shape[0]
+    _check_first_seed(group, done, seed, out)
     next_seed = int(group["meta/seed"][-1]) + 1 if done else seed
     _check_counts(group, counts, done, out)
     env = make(task, image_size=image_size)
