@@ -61,15 +61,31 @@ def evaluate_task(
     # the drum's strike count (scenes.make's target_hits); none: the env's default, 3
     options = {} if request.count is None else {"target_hits": request.count}
     perturbations = protocol.perturbations(occlude=request.occlude, move_duck=request.move_duck)
-    results = run_episodes(
-        lambda: info.make_env(image_size=size, **options),
-        driver,
-        protocol.seeds(request.seed, request.trials),
-        instruction=request.instruction,
-        perturbations=perturbations,
-        progress=request.progress,
-        desc=f"eval {executor.method} on {task_name}",
-    )
+    seeds = protocol.seeds(request.seed, request.trials)
+    desc = f"eval {executor.method} on {task_name}"
+    if request.video_dir:
+        from app.video import record_episodes
+
+        results = record_episodes(
+            lambda: info.make_env(image_size=size, **options),
+            driver,
+            seeds,
+            request.video_dir,
+            instruction=request.instruction,
+            perturbations=perturbations,
+            progress=request.progress,
+            desc=desc,
+        )
+    else:
+        results = run_episodes(
+            lambda: info.make_env(image_size=size, **options),
+            driver,
+            seeds,
+            instruction=request.instruction,
+            perturbations=perturbations,
+            progress=request.progress,
+            desc=desc,
+        )
     metrics = summarize(results)
     metrics["occluded_from_step"] = protocol.occlude_from_step if request.occlude else None
     metrics["duck_moved_at_step"] = protocol.move_duck_at_step if request.move_duck else None

@@ -201,3 +201,37 @@ def record_episode(env, driver, seed: int, out_dir: str | Path, **episode_kwargs
     result = episode.run()
     path = video.write(Path(out_dir) / video_name(driver.name, seed), result)
     return result, path
+
+
+def record_episodes(
+    make_env,
+    driver,
+    seeds,
+    out_dir: str | Path,
+    *,
+    instruction: str | None = None,
+    perturbations=(),
+    encoder=None,
+    progress: bool = False,
+    desc: str = "episodes",
+):
+    """`app.episode.run_episodes` with a video per trial: one `EpisodeResult` per seed, and
+    `<out_dir>/<method>_seed<seed>.mp4` for each."""
+    from tqdm.auto import tqdm
+
+    env = make_env()
+    try:
+        return [
+            record_episode(
+                env,
+                driver,
+                seed,
+                out_dir,
+                instruction=instruction,
+                encoder=encoder,
+                perturbations=perturbations,
+            )[0]
+            for seed in tqdm(seeds, desc=desc, disable=not progress)
+        ]
+    finally:
+        env.close()

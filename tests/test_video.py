@@ -56,3 +56,25 @@ def test_a_trial_video_shows_both_views_and_marks_the_blocked_steps(duck_env, tm
     # the scene view (right) still shows the tank while the policy camera is blocked
     right = frames[6][HEADER_H + 40 : HEADER_H + PANEL - 40, PANEL + 40 :].astype(float)
     assert right.std() > 2 * left[6].std()
+
+
+def test_eval_with_video_writes_one_mp4_per_trial_and_the_same_result(tmp_path):
+    from app.catalogue import EvalRequest
+    from app.checkpoints import load_executor
+    from app.rollout import evaluate_task
+
+    request = dict(trials=1, occlude=True, progress=False)
+    plain = evaluate_task(load_executor("duck", "image_bc", seed=0), "duck", EvalRequest(**request))
+    recorded = evaluate_task(
+        load_executor("duck", "image_bc", seed=0),
+        "duck",
+        EvalRequest(**request, video_dir=str(tmp_path)),
+    )
+    videos = sorted(tmp_path.glob("*.mp4"))
+    assert [v.name for v in videos] == ["image_bc_seed10000.mp4"]
+    frames = read_frames(videos[0])
+    # one frame per control step and the reset, the last held
+    assert len(frames) == round(plain["duration_mean"] * 10) + HOLD_FRAMES
+    # recording changes nothing the policy sees or does
+    for key in ("success_rate", "duration_mean", "execution_gap_mean", "failures"):
+        assert recorded[key] == plain[key], key
