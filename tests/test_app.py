@@ -114,7 +114,31 @@ def duck(app):
         app.session.sync()
     click(app.panel.reset)
     app.panel.policy.value = "Expert"
+    app.panel.compare.value = True
     return app
+
+
+def test_opens_ready_to_show_the_point():
+    """A fresh page: Diff-Control with Compare on, an instruction typed in, the close-up, Run
+    the only thing left to press (the Expert still in the list, Pause off while idle)."""
+    app = DemoApp(
+        task="drum",
+        port=0,
+        stream_hz=0,
+        policies=PolicyBook(availability=fake_availability, loader=loader),
+    )
+    try:
+        panel = app.panel
+        assert panel.policy.value == "Diff-Control"
+        assert panel.compare.value and app.session.options.compare
+        assert panel.instruction.value == "hit the drum three times"
+        assert panel.view.value == "Close-up (side)"
+        assert "Expert" in panel.policy.options
+        assert panel.pause.disabled
+        assert "blue: Diff-Control" in panel.legend.content
+        assert "orange: Diffusion Policy" in panel.legend.content
+    finally:
+        app.stop()
 
 
 def test_listens_on_localhost_only(app):
@@ -144,9 +168,10 @@ def test_run_pause_resume_reset(duck):
     start = session.path[0]
     wait_for(lambda: np.linalg.norm(session.path[-1] - start) > 0.01, what="the arm to move")
 
+    assert not panel.pause.disabled
     click(panel.pause)
     wait_for(lambda: panel.pause.label == "Resume", what="the Pause button to say Resume")
-    assert session.readouts().status == "paused"
+    assert session.sync().status == "paused"
     paused_at = session.steps
     time.sleep(0.5)
     assert session.steps == paused_at
@@ -155,9 +180,13 @@ def test_run_pause_resume_reset(duck):
     wait_for(lambda: session.steps > paused_at + 1, what="the run to resume")
     assert panel.pause.label == "Pause"
 
+    panel.instruction.value = "lift the rubber duck out of the tank with the ladle"
     click(panel.reset)
-    readouts = session.readouts()
-    assert readouts.status == "idle" and readouts.steps == 0
+    frame = session.sync()
+    assert frame.status == "idle" and frame.steps == 0
+    assert panel.pause.disabled  # nothing to pause
+    # Reset keeps what was typed.
+    assert panel.instruction.value == "lift the rubber duck out of the tank with the ladle"
     time.sleep(0.3)
     assert session.steps == 0
 
@@ -168,6 +197,8 @@ def test_run_pause_resume_reset(duck):
         ("", "empty"),
         ("scoop the duck " * 20, "too long"),
         ("what is the capital of France", "does not sound like"),
+        ("do not scoop the duck", "negation"),
+        ("drown the duck", "drown the duck"),
     ],
 )
 def test_bad_instruction_does_not_drive_the_robot(duck, text, says):
@@ -175,8 +206,10 @@ def test_bad_instruction_does_not_drive_the_robot(duck, text, says):
     panel.instruction.value = text
     click(panel.run)
     assert says in panel.feedback.content
+    # Every refusal names an instruction that works.
+    assert "Try \u201cscoop the duck out of the water\u201d" in panel.feedback.content
     time.sleep(0.3)
-    assert session.readouts().status == "idle" and session.steps == 0
+    assert session.sync().status == "idle" and session.steps == 0
 
 
 def test_nearest_instruction_and_similarity_are_shown(duck):
@@ -190,8 +223,7 @@ def test_nearest_instruction_and_similarity_are_shown(duck):
 def test_occlude_camera_changes_the_camera_image(duck):
     panel, session = duck.panel, duck.session
     session.set_stream_hz(10)
-    session.sync()
-    before = session.obs["image"].copy()  # the policy's view now, (H, W, 3)
+    before = np.array(session.sync().image)  # the policy's view now, (H, W, 3)
 
     def shown() -> np.ndarray:  # the panel's image, back at the policy's resolution
         image = panel.camera.image
@@ -204,14 +236,127 @@ def test_occlude_camera_changes_the_camera_image(duck):
         return (np.abs(shown().astype(int) - before.astype(int)).sum(axis=2) > 30).mean()
 
     panel.occlude.value = True
-    session.sync()
-    assert session.unwrapped.occluded
-    # The occluder blocks most of the view, in the image the page is sent.
+    assert session.sync().occluded
+    # The occluder blocks most of the view, in the image the page is sent, and says so.
     wait_for(lambda: blocked() > 0.3, what="the occluder to show in the camera image")
-    panel.occlude.value = False
-    session.sync()
-    assert not session.unwrapped.occluded
+    assert "BLOCKED" in panel.camera.label
+    # Reset clears it (and the checkbox follows).
+    click(panel.reset)
+    assert not session.sync().occluded and not session.env.unwrapped.occluded
+    assert not panel.occlude.value
     wait_for(lambda: blocked() < 0.05, what="the camera image to clear")
+    assert "BLOCKED" not in panel.camera.label
+
+
+def _raw_client(app):
+    """A websocket client that speaks viser's protocol but is not the page: it can send any
+    message, as a hostile or broken page could."""
+    import msgspec
+    import viser
+    from websockets.sync.client import connect
+
+    ws = connect(
+        f"ws://127.0.0.1:{app.port}",
+        subprotocols=[f"viser-v{viser.__version__}"],
+        max_size=None,
+        open_timeout=30,
+        ping_interval=None,
+    )
+    # viser counts a page as connected (and runs callbacks for it) from its first camera report.
+    camera = {
+        "type": "ViewerCameraMessage",
+        "wxyz": (1.0, 0.0, 0.0, 0.0),
+        "position": (1.0, -1.0, 1.0),
+        "image_height": 480,
+        "image_width": 640,
+        "fov": 1.0,
+        "near": 0.01,
+        "far": 100.0,
+        "look_at": (0.5, 0.0, 0.1),
+        "up_direction": (0.0, 0.0, 1.0),
+    }
+    ws.send(msgspec.msgpack.encode(camera))
+    return ws
+
+
+def _send(ws, handle, **updates) -> None:
+    import msgspec
+
+    message = {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": updates}
+    ws.send(msgspec.msgpack.encode(message))
+
+
+def test_hostile_gui_values_are_clamped_or_refused_and_the_session_carries_on(duck):
+    panel, session, gate = duck.panel, duck.session, duck.gui_gate
+    task_before, text_before = panel.task.value, panel.instruction.value
+
+    def refusals_after(count: int) -> None:
+        wait_for(lambda: len(gate.refused) > count, what="the server to answer the message")
+
+    with _raw_client(duck) as hostile, _raw_client(duck) as bystander:
+        n = len(gate.refused)
+        _send(hostile, panel.samples, value=3000)  # the slider's maximum is 32
+        refusals_after(n)
+        wait_for(lambda: session.options.num_samples == 32, what="Samples clamped to 32")
+        assert panel.samples.value == 32 and "Samples: 3000 is outside 1..32" in gate.refused[-1]
+        assert "Refused: Samples" in panel.feedback.content
+
+        n = len(gate.refused)
+        _send(hostile, panel.denoising, value=-7)
+        refusals_after(n)
+        wait_for(lambda: session.options.denoising_steps == 1, what="Denoising steps clamped")
+
+        for handle, updates, says in (
+            (panel.task, {"value": "Pancake"}, "'Pancake' is not one of"),
+            (panel.samples, {"max": 10_000}, "only its value can change"),
+            (panel.occlude, {"value": "yes"}, "expected on or off"),
+            (panel.instruction, {"value": "x" * 2_000_000}, "2000000 characters is too long"),
+            (panel.denoising, {"value": float("nan")}, "finite"),
+        ):
+            n = len(gate.refused)
+            _send(hostile, handle, **updates)
+            refusals_after(n)
+            assert says in gate.refused[-1], gate.refused[-1]
+        assert panel.task.value == task_before and session.task == "duck"
+        assert panel.samples.max == 32 and not panel.occlude.value
+        assert panel.instruction.value == text_before
+        # Nothing of the 2 MB instruction reached the other tab.
+        received = b""
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            try:
+                received += bytes(bystander.recv(timeout=0.2))
+            except TimeoutError:
+                pass
+        assert b"x" * 1000 not in received
+
+    # The session is unharmed: a run starts and the arm moves.
+    panel.samples.value = 8
+    panel.denoising.value = 10
+    panel.instruction.value = "scoop the duck out of the water"
+    panel.policy.value = "Expert"
+    click(panel.run)
+    wait_for(lambda: session.steps >= 3, what="the run after the hostile messages")
+    click(panel.reset)
+
+
+def test_counts_the_policy_cannot_honour_are_refused(app):
+    if app.session.task != "drum":
+        app.panel.task.value = "Drum beats"
+        app.session.sync()
+    panel = app.panel
+    for text, says in (
+        ("hit the drum nineteen times", "cannot honour 19"),
+        ("do not hit the drum", "negation"),
+        ("hit the drum twice", "cannot honour 2"),
+    ):
+        panel.instruction.value = text
+        click(panel.run)
+        assert says in panel.feedback.content
+        assert "Try \u201chit the drum three times\u201d" in panel.feedback.content
+        assert app.session.sync().status == "idle"
+    panel.task.value = "Duck scoop"
+    app.session.sync()
 
 
 def _drag(app, xyz) -> None:
@@ -231,7 +376,7 @@ def _drag(app, xyz) -> None:
 
 
 def test_duck_drag_moves_the_duck_and_is_kept_in_the_tank(duck):
-    env = duck.session.unwrapped
+    env = duck.session.env.unwrapped
     start = duck_position(env)
     target = start + np.array([0.05, -0.04, 0.0])
     _drag(duck, target)
@@ -242,16 +387,14 @@ def test_duck_drag_moves_the_duck_and_is_kept_in_the_tank(duck):
     duck.session.sync()
     placed = duck_position(env)
     assert placed[0] < start[0] + 1.0
-    assert "put back inside" in duck.session.readouts().message
+    assert "put back inside" in duck.session.sync().message
 
 
 def test_task_switch_rebuilds_the_scene(app):
     panel, session = app.panel, app.session
     panel.task.value = "Drum beats"
     session.sync()
-    assert session.task == "drum" and session.unwrapped.__class__.__name__.lower().startswith(
-        "drum"
-    )
+    assert session.task == "drum" and session.env.unwrapped.task == "drum"
     assert panel.hits.visible and not panel.duck_height.visible
     assert app.duck_gizmo is None and app.scene is not None
     assert app.scene.body_frame("drum") is not None
@@ -267,15 +410,18 @@ def test_cosine_mode_samples_both_policies_at_the_point(app):
     session.sync()
     assert session.task == "cosine" and app.scene is None and cosine.folder.visible
     assert not panel.run.visible and not panel.occlude.visible
+    # The policy choice and its unavailability notes belong to the robot tasks' page.
+    assert not panel.policy.visible and not panel.availability.visible
     panel.samples.value = 6
     cosine.phase.value = 2.0  # on the falling branch
+    assert session.sampler.idle(), "the sampler thread did not finish"
     for method in ("diffusion_policy", "diff_control"):
         assert cosine.last_samples[method].shape == (6, 24, 1)
     assert (
         "Diffusion Policy: " in cosine.summary.content
         and "Diff-Control: " in cosine.summary.content
     )
-    assert "orange: Diffusion Policy" in panel.legend.content
+    assert cosine.plot.shown == ("cosine", (("diff_control", 6), ("diffusion_policy", 6)))
     panel.task.value = "Duck scoop"
     session.sync()
     assert not cosine.folder.visible and app.scene is not None
@@ -291,35 +437,61 @@ def test_policy_run_draws_samples_compare_and_previous_window(duck):
     panel.instruction.value = "scoop up the floating duck"
     click(panel.run)
     assert panel.status.value == "running", panel.feedback.content
-    wait_for(
-        lambda: (
-            session.drawn_plan is not None
-            and session.drawn_plan.prev_window is not None
-            and session.drawn_plan.compare_samples is not None
-            and len(session.drawn_plan.samples) == 4
-        ),
-        timeout=60,
-        what="a second replan",
-    )
-    plan = session.drawn_plan
+
+    def second_replan_drawn() -> bool:
+        plan = session.frame.plan
+        return (
+            plan is not None
+            and plan.prev_window is not None
+            and plan.compare_samples is not None
+            and len(plan.samples) == 4
+        )
+
+    wait_for(second_replan_drawn, timeout=60, what="a second replan")
+    click(panel.pause)
+    frame = session.sync()
+    plan = frame.plan
     assert plan.samples.shape == (4, 16, 7) and plan.compare_samples.shape == (4, 16, 7)
     assert plan.compare_method == "diffusion_policy"
     sets = duck.overlay.visible_sets  # line segments drawn: W - 1 per window
-    wait_for(
-        lambda: (
-            sets.get("samples") == 4 * 15
-            and sets.get("compare") == 4 * 15
-            and sets.get("previous") == 15
-        ),
-        what="4 + 4 sampled windows and the previous window in the scene",
-    )
+    assert sets.get("samples") == 4 * 15 and sets.get("compare") == 4 * 15
+    assert sets.get("samples_chosen") == 15 and sets.get("previous") == 15
+    assert sets.get("samples_ends") == 4 and sets.get("compare_ends") == 4  # end dots
     assert "orange: Diffusion Policy" in panel.legend.content
-    wait_for(
-        lambda: panel.gap.value != "" and panel.latency.value != "", what="gap and latency readouts"
-    )
-    assert float(panel.gap.value) >= 0 and float(panel.latency.value) > 0
+    assert "pink: the previous window" in panel.legend.content
+    # The live plot holds both methods' windows of that replan: the duck's distance over the
+    # window's steps, one series per sample (plus the x axis).
+    assert panel.plot.shown == ("duck", (("diff_control", 4), ("diffusion_policy", 4)))
+    assert len(panel.plot.handle.data) == 1 + 8 and len(panel.plot.handle.data[1]) == 16
+    assert "Diff-Control (blue): end points" in panel.spread.content
+    assert "Diffusion Policy (orange): end points" in panel.spread.content
+    assert panel.latency.value != "" and float(panel.latency.value) > 0
     click(panel.reset)
+
+
+def test_execution_gap_readout_is_the_papers(duck):
+    """The readout is |new[0] - prev[h - 1]|: the last executed action of the previous window
+    against the first of the next one (Table II's definition), in cm."""
+    panel, session = duck.panel, duck.session
+    panel.policy.value = "Diffusion Policy"
+    panel.samples.value = 1
     panel.compare.value = False
+    panel.instruction.value = "scoop the duck out of the water"
+    click(panel.run)
+    wait_for(
+        lambda: session.frame.plan is not None and session.frame.plan.prev_window is not None,
+        timeout=60,
+        what="a second replan",
+    )
+    click(panel.pause)
+    frame = session.sync()
+    plan, h = frame.plan, 8
+    expected = np.linalg.norm(plan.samples[0, 0, :3] - plan.prev_window[h - 1, :3]) * 100
+    # Windows of an untrained policy jump: h - 1 and h give clearly different gaps.
+    other = np.linalg.norm(plan.samples[0, 0, :3] - plan.prev_window[h, :3]) * 100
+    assert abs(expected - other) > 0.05
+    assert float(panel.gap.value) == pytest.approx(expected, abs=0.006)
+    click(panel.reset)
 
 
 def test_unavailable_and_broken_policies_do_not_crash(duck):
@@ -334,13 +506,88 @@ def test_unavailable_and_broken_policies_do_not_crash(duck):
     panel.instruction.value = "scoop the duck out of the water"
     click(panel.run)
     assert "Could not start" in panel.feedback.content and "truncated" in panel.feedback.content
-    assert session.readouts().status == "idle"
+    assert session.sync().status == "idle"
     assert session.policies.available("duck")["bcz_lstm"].startswith("failed to load")
     # The server still works: the expert runs.
     panel.policy.value = "Expert"
     click(panel.run)
     assert panel.status.value == "running"
     click(panel.reset)
+
+
+def _short_drum(limit: int):
+    """Drum worlds whose episodes end after `limit` control steps (a quick failure)."""
+    import gymnasium
+
+    from app.web.session import default_make_env
+
+    return lambda task: gymnasium.wrappers.TimeLimit(default_make_env(task), limit)
+
+
+def test_windows_stay_after_a_run_ends_and_the_failure_is_in_the_tasks_words():
+    app = DemoApp(
+        task="drum",
+        port=0,
+        stream_hz=5.0,
+        policies=PolicyBook(availability=fake_availability, loader=loader),
+        encoder=None,
+        make_env=_short_drum(20),
+    )
+    try:
+        panel, session = app.panel, app.session
+        panel.samples.value = 3
+        assert panel.on_run(), panel.feedback.content
+        wait_for(lambda: session.frame.status != "running", timeout=90, what="the run to end")
+        frame = session.sync()
+        # 20 steps cannot make three strikes: it says how many, against the count asked.
+        assert frame.status.startswith("failed: time is up at ") and "of 3 hits" in frame.status
+        assert "of 3 hits" in panel.message.content
+        # The last windows stay on screen until the next Run (a busy machine may bring the
+        # last replan's extra samples after the end).
+        wait_for(lambda: session.sync().plan is not None, what="the last replan's windows")
+        wait_for(
+            lambda: app.overlay.visible_sets.get("samples") == 3 * 15, what="the windows drawn"
+        )
+        time.sleep(0.5)
+        assert app.overlay.visible_sets.get("samples") == 3 * 15
+        assert panel.pause.disabled
+        assert panel.on_run()
+        assert session.sync().plan is None or session.frame.plan.step == 0
+    finally:
+        app.stop()
+
+
+def test_failure_reasons_speak_the_tasks_language():
+    from app.web.tasks import failure_reason
+
+    assert failure_reason("drum", {"hits": 2, "failure": "time limit"}, True) == (
+        "time is up at 2 of 3 hits"
+    )
+    assert "4 hits" in failure_reason("drum", {"hits": 4, "failure": "fourth hit"}, False)
+    floating = {"duck_height": -0.01, "in_ladle": False, "failure": "time limit"}
+    assert failure_reason("duck", floating, True) == "time is up: the duck is still in the water"
+    left = {"duck_height": -0.01, "in_ladle": False, "failure": "duck left the tank"}
+    assert failure_reason("duck", left, False) == "the duck left the tank"
+
+
+def test_sample_spread_says_how_far_apart_the_samples_are():
+    from app.web.tasks import TASKS
+
+    head = np.array([0.5, 0.0, 0.14])
+    hover = np.zeros((16, 7))
+    hover[:, 2] = 0.14 + 0.09  # 9 cm above the head all along
+    strike = hover.copy()
+    strike[6:10, 2] = 0.14 + 0.01  # down to 1 cm above it
+    windows = np.stack([strike, hover, hover, hover])
+    spread = TASKS["drum"].spread(windows, head, None)
+    assert spread.text == "1 of 4 windows strike, 3 hover" and spread.minority == 0.25
+    assert TASKS["drum"].spread(windows[1:], head, None).minority == 0.0
+    # Plotted: the tool's height above the head, cm.
+    heights = TASKS["drum"].plot_values(windows, head)
+    assert heights.shape == (4, 16) and heights[0, 7] == pytest.approx(1.0)
+    ends = np.zeros((2, 16, 7))
+    ends[1, -1, 0] = 0.1  # end points 10 cm apart: RMS distance to their mean 5 cm
+    assert TASKS["duck"].spread(ends, None, None).spread_cm == pytest.approx(5.0)
 
 
 def test_cli_prints_url_takes_next_port_and_stops_on_ctrl_c():
@@ -431,6 +678,15 @@ def test_scene_drawer_decimates_meshes_and_keeps_see_through_geoms():
         opacities = [m.opacity for b in tank._bodies.values() for m in b.meshes]
         assert any(o is not None and 0 < o < 1 for o in opacities), "water and tank see-through"
         assert tank.body_frame("duck") is not None
+
+        # The occluder: opaque in the model (the robot's camera), see-through in the browser.
+        board = duck.model.geom("occluder_board")
+        assert duck.model.geom_rgba[board.id][3] == 1.0
+        seen = MjScene(server, duck.model, root="/seen", opacity={"occluder_board": 0.25})
+        occluder = seen._bodies[int(duck.model.geom_bodyid[board.id])]
+        assert [m.opacity for m in occluder.meshes] == [0.25]
+        plain = tank._bodies[int(duck.model.geom_bodyid[board.id])]
+        assert [m.opacity for m in plain.meshes] == [None]
     finally:
         server.stop()
 
@@ -451,6 +707,31 @@ def test_stream_rate_drops_under_load_and_recovers():
     assert rate.paused and not rate.due()
 
 
+def test_stream_rate_follows_what_the_browser_draws():
+    """A page that draws 2 frames/s or has not applied the frames sent lowers the rate; the
+    server's own ticks have slack all along."""
+    from app.web.streaming import BrowserReports, StreamRate
+
+    reports = BrowserReports()
+    assert not reports.report(1, "fps=1e9 frame=3")  # malformed: ignored
+    assert reports.report(1, "fps=2.00 frame=40")
+    rate = StreamRate(10.0, min_hz=1.0)
+    for _ in range(30):
+        rate.feedback(busy_fraction=0.1, browser=reports.slowest(), sent_seq=41)
+    assert rate.hz == pytest.approx(1.4)  # 0.7 x what it draws
+    assert rate.limited_by == "browser" and rate.browser_hz == 2.0
+    # A fast page that has not applied the last 30 frames: it is behind, slow down.
+    fast = StreamRate(10.0, min_hz=1.0)
+    fast.feedback(busy_fraction=0.1, browser=(60.0, 10), sent_seq=40)
+    assert fast.hz < 10.0
+    # A fast page that keeps up: full rate.
+    for _ in range(30):
+        fast.feedback(busy_fraction=0.1, browser=(60.0, 40), sent_seq=41)
+    assert fast.hz == 10.0 and fast.limited_by == ""
+    # Reports expire with the page.
+    assert reports.slowest(now=1e12) is None
+
+
 def test_cosine_view_with_the_shipped_checkpoints_shows_figure_2():
     from app.checkpoints import available_methods
 
@@ -464,6 +745,7 @@ def test_cosine_view_with_the_shipped_checkpoints_shows_figure_2():
         phases = (1.3, 2.0, 4.0, 5.2)  # away from the turning points, both branches
         for phase in phases:
             app.cosine.phase.value = phase  # moving the point redraws the samples
+            assert app.session.sampler.idle(), "the sampler thread did not finish"
             assert len(app.cosine.last_directions["diff_control"]) == 32
             truth = app.cosine.cosine.true_direction(phase)
             for method in right:

@@ -2,7 +2,8 @@
 
 The page renders through SwiftShader (no GPU), which is slow while the server streams, so
 the app streams at 1 Hz here. viser's <label> does not point at its input, so inputs are
-found through their row. Screenshots are kept in test-artifacts/browser/.
+found through their row. Small untrained policies (tests/test_app.py's) stand in for the
+checkpoints. Screenshots are kept in test-artifacts/browser/.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = Path("/usr/bin/chromium")
+from app.web.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+
 if not CHROMIUM.exists():
     pytest.skip(
         "Debian's chromium is not installed (/usr/bin/chromium); "
@@ -23,31 +25,23 @@ if not CHROMIUM.exists():
     )
 playwright_api = pytest.importorskip("playwright.sync_api", reason="pip install playwright")
 
+from test_app import fake_availability, loader  # noqa: E402
+
 from app.web.policies import PolicyBook  # noqa: E402
 from app.web.server import DemoApp, duck_position  # noqa: E402
 
 pytestmark = pytest.mark.browser
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "browser"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 VIEWPORT = {"width": 960, "height": 640}
-
-
-def no_checkpoints(task: str) -> dict[str, str | None]:
-    return {}
 
 
 @pytest.fixture(scope="module")
 def app():
     app = DemoApp(
-        task="duck", port=0, stream_hz=1.0, policies=PolicyBook(availability=no_checkpoints)
+        task="duck",
+        port=0,
+        stream_hz=1.0,
+        policies=PolicyBook(availability=fake_availability, loader=loader),
     )
     yield app
     app.stop()
@@ -61,7 +55,7 @@ def page(app):
             executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
         )
         page = browser.new_page(viewport=VIEWPORT)
-        page.set_default_timeout(60_000)
+        page.set_default_timeout(180_000)
         page.goto(f"http://127.0.0.1:{app.port}/")
         page.get_by_role("button", name="Run").wait_for()
         yield page
@@ -79,7 +73,7 @@ def png_pixels(png: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
 
-def wait_for(predicate, timeout: float = 40.0, what: str = "condition") -> None:
+def wait_for(predicate, timeout: float = 120.0, what: str = "condition") -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
@@ -99,6 +93,70 @@ def test_page_loads_and_the_3d_view_is_drawn(app, page):
     # A blank or one-colour canvas has a handful of colours; the robot, tank and table many.
     assert len(colours) > 40, f"the 3D view looks blank ({len(colours)} colours)"
     assert pixels.std() > 10
+
+
+def by_handle(page, handle):
+    """The page element of a viser GUI handle (viser gives it the handle's uuid as id)."""
+    return page.locator(f"[id='{handle._impl.uuid}']")
+
+
+def test_the_page_opens_on_diff_control_with_compare_and_an_instruction(app, page):
+    """What a new user sees before touching anything: one click on Run shows the point."""
+    panel = app.panel
+    assert by_handle(page, panel.policy).input_value() == "Diff-Control"
+    assert by_handle(page, panel.compare).is_checked()
+    assert by_handle(page, panel.instruction).input_value() == "scoop the duck out of the water"
+    assert by_handle(page, panel.view).input_value() == "Close-up (side)"
+    # The tab's camera is where the View says (a new tab gets the selected view too).
+    client = next(iter(app.server.get_clients().values()))
+    wanted = np.asarray(app.server.initial_camera.position)
+    wait_for(
+        lambda: np.linalg.norm(np.asarray(client.camera.position) - wanted) < 1e-3,
+        what="the page's camera at the close-up",
+    )
+    # The robot camera starts on the first screen, without scrolling.
+    image = page.get_by_text("Robot camera", exact=False).first
+    assert image.bounding_box()["y"] < VIEWPORT["height"]
+
+
+# The uPlot charts the page has drawn, as viser's own test hooks expose them.
+_PLOTS_JS = """() => {
+    const plots = (window.__viserTestpoints || {}).uplots || {};
+    return Object.values(plots).map(p => ({
+        series: p.chart.series.length,
+        points: p.chart.data.length > 1 ? p.chart.data[1].length : 0,
+        finite: p.chart.data.slice(1)
+            .reduce((n, s) => n + Array.from(s).filter(v => Number.isFinite(v)).length, 0),
+    }));
+}"""
+
+
+def test_the_plot_receives_the_sampled_windows_during_a_run(app, page):
+    panel, session = app.panel, app.session
+    panel.samples.value = 3
+    panel.compare.value = True
+    panel.policy.value = "Diff-Control"
+    panel.instruction.value = "scoop the duck out of the water"
+    assert panel.on_run(), panel.feedback.content
+
+    def drawn() -> bool:
+        plan = session.frame.plan
+        return plan is not None and plan.compare_samples is not None and len(plan.samples) == 3
+
+    wait_for(drawn, timeout=180, what="a replan with Compare's windows")
+    panel.pause.value = True
+    session.sync()
+    # x axis + 3 Diff-Control + 3 Diffusion Policy windows, W = 16 steps each.
+    wait_for(
+        lambda: any(p["series"] == 7 and p["points"] == 16 for p in page.evaluate(_PLOTS_JS)),
+        timeout=180,
+        what="the page's plot to hold both methods' windows",
+    )
+    plot = next(p for p in page.evaluate(_PLOTS_JS) if p["series"] == 7)
+    assert plot["finite"] == 6 * 16
+    page.screenshot(path=str(ARTIFACTS / "plot.png"))
+    panel.reset.value = True
+    session.sync()
 
 
 def test_typing_an_instruction_and_pressing_run_starts_a_run(app, page):
@@ -127,7 +185,7 @@ _IMG_PIXELS_JS = """img => {
 
 
 def _camera_image(page) -> np.ndarray:
-    image = page.get_by_text("Robot camera", exact=True).locator("xpath=..").locator("img")
+    image = page.get_by_text("Robot camera", exact=False).first.locator("xpath=..").locator("img")
     size = image.evaluate("img => [img.naturalHeight, img.naturalWidth]")
     rgba = np.array(image.evaluate(_IMG_PIXELS_JS), dtype=np.uint8)
     return rgba.reshape(size[0], size[1], 4)[..., :3]
@@ -136,7 +194,7 @@ def _camera_image(page) -> np.ndarray:
 def test_occlude_camera_changes_the_camera_image(app, page):
     before = _camera_image(page)
     row(page, "Occlude camera").locator("input").check()
-    wait_for(lambda: app.session.readouts().occluded, what="the occluder to move")
+    wait_for(lambda: app.session.frame.occluded, what="the occluder to move")
 
     def changed() -> bool:
         after = _camera_image(page)
@@ -146,6 +204,16 @@ def test_occlude_camera_changes_the_camera_image(app, page):
         )
 
     wait_for(changed, what="the camera image in the page to change")
+    # Opaque to the policy's camera (it shows the board), see-through in the 3D view.
+    occluder = app.scene.body_frame("occluder").name
+    opacity = page.evaluate(
+        """prefix => Object.entries(window.__viserSceneTree.getState())
+            .filter(([name, node]) => name.startsWith(prefix + "/mesh"))
+            .map(([name, node]) => node.message.props.opacity)""",
+        occluder,
+    )
+    assert opacity and all(o is not None and 0 < o < 0.5 for o in opacity), opacity
+    assert "BLOCKED" in page.get_by_text("Robot camera", exact=False).first.inner_text()
     from PIL import Image
 
     Image.fromarray(_camera_image(page)).save(ARTIFACTS / "camera-occluded.png")
@@ -178,7 +246,7 @@ def _project(client, canvas_box, point: np.ndarray) -> tuple[float, float]:
 def test_dragging_the_duck_gizmo_moves_the_duck(app, page):
     app.panel.reset.value = True  # a fresh, still episode: the duck stays where it is put
     session = app.session
-    env = session.unwrapped
+    env = session.env.unwrapped
     start = duck_position(env)
     client = next(iter(app.server.get_clients().values()))
     # Look down at the duck from the far side of the tank (the arm is behind it), close by
@@ -206,7 +274,7 @@ def test_dragging_the_duck_gizmo_moves_the_duck(app, page):
     page.mouse.up()
     wait_for(
         lambda: duck_position(env)[1] > start[1] + 0.02,
-        timeout=20,
+        timeout=120,
         what="the duck to move in the simulation",
     )
     moved = duck_position(env) - start
@@ -219,7 +287,7 @@ def test_two_tabs_watch_and_drive_the_same_simulation(app, page):
     it leaves the server and the first tab working."""
     # Another window of the same browser (its own context, as a second user would have).
     second = page.context.browser.new_page(viewport=VIEWPORT)
-    second.set_default_timeout(60_000)
+    second.set_default_timeout(180_000)
     second.goto(f"http://127.0.0.1:{app.port}/")
     second.get_by_role("button", name="Run").wait_for()
     wait_for(lambda: len(app.server.get_clients()) == 2, what="the second tab to connect")

@@ -16,8 +16,11 @@ import time
 import numpy as np
 import viser
 
+from app.web.frame import Plan
 from app.web.overlays import PREVIOUS_COLOR, color_name, method_color, window_segments
+from app.web.plot import WindowPlot
 from app.web.policies import METHOD_LABELS
+from app.web.sampler import clamp_denoising
 
 #: Metres of scene per radian of phase, and per unit of y.
 X_SCALE = 0.25
@@ -37,7 +40,9 @@ class CosineView:
 
     Args:
         server: where to draw.
-        session: gives the policies (`session.policies`) and the sample count.
+        session: gives the policies (`session.policies`), the sample count and denoising
+            steps (`session.options`) and the worker the samples are drawn on
+            (`session.sampler`: never on viser's callback threads).
     """
 
     def __init__(self, server: viser.ViserServer, session) -> None:
@@ -58,12 +63,13 @@ class CosineView:
             self.phase = gui.add_slider(
                 "Phase", min=0.0, max=float(2 * np.pi), step=0.01, initial_value=1.2
             )
-            self.phase.on_update(lambda event: self.draw_samples())
+            self.phase.on_update(lambda event: self.request_samples())
             self.play = gui.add_checkbox("Play", initial_value=False)
             self.play.on_update(lambda event: self._start_play() if self.play.value else None)
             self.resample = gui.add_button("Resample")
-            self.resample.on_click(lambda event: self.draw_samples())
+            self.resample.on_click(lambda event: self.request_samples())
             self.summary = gui.add_markdown("")
+            self.plot = WindowPlot(server)
         self.folder.visible = False
 
     # ---- showing and hiding -------------------------------------------------------------
@@ -97,7 +103,7 @@ class CosineView:
         for client in server.get_clients().values():
             client.camera.position = eye
             client.camera.look_at = target
-        self.draw_samples()
+        self.request_samples()
 
     def hide(self) -> None:
         self.play.value = False
@@ -110,6 +116,11 @@ class CosineView:
                 self.server.scene.remove_by_name(f"/cosine/{method}/{part}")
 
     # ---- sampling -----------------------------------------------------------------------
+    def request_samples(self) -> None:
+        """Sample and draw at the slider's phase, on the session's sampler thread (the
+        newest request wins: a fast-moving slider skips phases, never queues them)."""
+        self.session.sampler.submit("cosine", self.draw_samples)
+
     def draw_samples(self) -> dict[str, str]:
         """Sample both policies at the slider's phase and draw them.
 
@@ -118,7 +129,7 @@ class CosineView:
         """
         phase = float(self.phase.value)
         y_now = float(self.cosine.curve(phase))
-        n = max(1, int(self.session.num_samples))
+        n = int(self.session.options.num_samples)
         available = self.session.policies.available("cosine")
         missing: dict[str, str] = {}
         lines = []
@@ -162,11 +173,23 @@ class CosineView:
                         thickness=0.009,
                     )
         self.summary.content = f"At phase {phase:.2f} (y = {y_now:.2f}):\n" + "\n".join(lines)
+        drawn = {m: s for m, s in self.last_samples.items() if m not in missing}
+        if "diff_control" in drawn:
+            self.plot.show(
+                "cosine",
+                Plan(
+                    method="diff_control",
+                    samples=drawn["diff_control"],
+                    compare_method="diffusion_policy" if "diffusion_policy" in drawn else None,
+                    compare_samples=drawn.get("diffusion_policy"),
+                ),
+                METHOD_LABELS,
+            )
         return missing
 
     def _sample(self, method: str, phase: float, y_now: float, n: int) -> np.ndarray:
         executor = self.session.policies.executor("cosine", method)
-        executor.denoising_steps = self.session.steps_for(executor)
+        steps = clamp_denoising(executor.policy, self.session.options.denoising_steps)
         obs = {"state": np.array([y_now], dtype=np.float32)}
         # The true history: the window a policy following the curve made h steps ago.
         prev = (
@@ -174,7 +197,7 @@ class CosineView:
             if executor.policy.uses_history
             else None
         )
-        return executor.sample(obs, n, prev_window=prev)
+        return executor.sample(obs, n, prev_window=prev, denoising_steps=steps)
 
     def _draw_point(self, method: str, phase: float, y_now: float, row: float) -> None:
         self.server.scene.add_icosphere(
@@ -194,7 +217,7 @@ class CosineView:
             while self.play.value and self.folder.visible:
                 start = time.monotonic()
                 phase = (float(self.phase.value) + self.cosine.PHASE_STEP) % (2 * np.pi)
-                self.phase.value = phase  # triggers draw_samples
+                self.phase.value = phase  # requests the samples at the new phase
                 time.sleep(max(0.0, 0.1 - (time.monotonic() - start)))
 
         self._play_thread = threading.Thread(target=play, name="cosine-play", daemon=True)

@@ -1,12 +1,22 @@
 """Checking a typed instruction before it drives the robot.
 
 The text is embedded with the same frozen sentence encoder the policies were trained with
-and compared with the task's trained paraphrases. Text that is empty, too long, or not close
-enough in meaning to any of them is refused with a message saying why.
+and compared with the task's trained paraphrases. Refused, with a message that names an
+instruction that works:
+
+- empty or too long text;
+- text not close enough in meaning to any trained instruction;
+- a negation ("do not hit the drum", "never scoop the duck"): a sentence embedding puts it
+  next to the sentence it negates, and the policy would do exactly what was forbidden;
+- text closer to a goal the task contradicts than to any trained instruction ("drown the
+  duck" scores 0.83 against "scoop the duck out of the water");
+- a count the policy cannot honour ("hit the drum nineteen times": the drum policy was
+  trained on exactly three strikes and strikes three times whatever the number).
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -18,6 +28,55 @@ import numpy as np
 SIMILARITY_THRESHOLD = 0.5
 #: Longer text is refused rather than silently truncated by the encoder (256 word pieces).
 MAX_CHARS = 200
+#: A text is taken for a contrary goal only if it is this much nearer to it than to every
+#: trained instruction ("save the duck" is about as near "drown the duck" as to the task).
+CONTRARY_MARGIN = 0.05
+#: ... or if it is nearer to it than to the task and this close to it in absolute terms.
+CONTRARY_CLOSE = 0.85
+
+_NEGATION = re.compile(
+    r"\b(not|don'?t|doesn'?t|never|avoid|without|refrain|nothing|none|neither|nor)\b|n't\b",
+    re.IGNORECASE,
+)
+_NUMBER_WORDS = {
+    "once": 1,
+    "twice": 2,
+    "thrice": 3,
+    "one": 1,
+    "two": 2,
+    "three": 3,
+    "four": 4,
+    "five": 5,
+    "six": 6,
+    "seven": 7,
+    "eight": 8,
+    "nine": 9,
+    "ten": 10,
+    "eleven": 11,
+    "twelve": 12,
+    "thirteen": 13,
+    "fourteen": 14,
+    "fifteen": 15,
+    "sixteen": 16,
+    "seventeen": 17,
+    "eighteen": 18,
+    "nineteen": 19,
+    "twenty": 20,
+    "thirty": 30,
+    "forty": 40,
+    "fifty": 50,
+    "hundred": 100,
+    "dozen": 12,
+    "single": 1,
+    "double": 2,
+    "triple": 3,
+}
+_COUNT = re.compile(r"\b(\d+|" + "|".join(_NUMBER_WORDS) + r")\b", re.IGNORECASE)
+_VAGUE_COUNT = re.compile(
+    r"\b(several|many|multiple|a few|a couple|some times|repeatedly|forever|endlessly|"
+    r"again and again|nonstop|non-stop|continuously)\b",
+    re.IGNORECASE,
+)
 
 
 @dataclass(frozen=True)
@@ -39,40 +98,86 @@ class InstructionCheck:
     embedding: np.ndarray | None = None
 
 
+def counts_in(text: str) -> list[int]:
+    """The numbers a text asks for ("nineteen", "19", "twice" -> 19, 19, 2)."""
+    out = []
+    for match in _COUNT.finditer(text):
+        word = match.group(1).lower()
+        out.append(int(word) if word.isdigit() else _NUMBER_WORDS[word])
+    return out
+
+
 def check_instruction(
     text: str,
     trained: Sequence[str],
     encoder,
     threshold: float = SIMILARITY_THRESHOLD,
     max_chars: int = MAX_CHARS,
+    count: int | None = None,
+    contrary: Sequence[str] = (),
 ) -> InstructionCheck:
     """Embed `text` and compare it with the task's trained instructions.
 
     Args:
         text: what the person typed.
-        trained: the task's instruction paraphrases.
+        trained: the task's instruction paraphrases; the first is named as one that works.
         encoder: has `encode(list[str]) -> (N, L)` unit-norm rows.
+        count: the only count the policy honours (the drum's 3); None: counts not checked.
+        contrary: goals the task contradicts ("drown the duck"); text nearer one of them
+            than to every trained instruction is refused.
     """
+    example = f"\u201c{trained[0]}\u201d" if trained else "one of the task's instructions"
+    try_this = f" Try {example}."
     text = (text or "").strip()
     if not text:
-        return InstructionCheck(False, "Type an instruction first (the text is empty).")
+        return InstructionCheck(False, "Type an instruction first (the text is empty)." + try_this)
     if len(text) > max_chars:
         return InstructionCheck(
-            False, f"The instruction is too long ({len(text)} characters; at most {max_chars})."
+            False,
+            f"The instruction is too long ({len(text)} characters; at most {max_chars})."
+            + try_this,
         )
-    vectors = encoder.encode([text, *trained])
-    query, candidates = vectors[0], vectors[1:]
-    similarities = candidates @ query
+    if _NEGATION.search(text):
+        return InstructionCheck(
+            False,
+            "The policy cannot follow a negation (it would do what the sentence forbids); "
+            "say what it should do." + try_this,
+        )
+    if count is not None:
+        asked = [n for n in counts_in(text) if n != count]
+        if asked or _VAGUE_COUNT.search(text):
+            what = f"{asked[0]}" if asked else "that count"
+            return InstructionCheck(
+                False,
+                f"The policy was trained on exactly {count}; it cannot honour {what}." + try_this,
+            )
+    vectors = encoder.encode([text, *trained, *contrary])
+    query = vectors[0]
+    similarities = vectors[1 : 1 + len(trained)] @ query
     best = int(np.argmax(similarities))
     nearest, similarity = trained[best], float(similarities[best])
     if similarity < threshold:
         return InstructionCheck(
             False,
             f"That does not sound like this task (similarity {similarity:.2f} < {threshold:.2f} "
-            f"to the nearest trained instruction); the robot was not started.",
+            f"to the nearest trained instruction); the robot was not started." + try_this,
             nearest,
             similarity,
         )
+    if contrary:
+        against = vectors[1 + len(trained) :] @ query
+        worst = int(np.argmax(against))
+        near = float(against[worst])
+        if near > similarity and (near >= CONTRARY_CLOSE or near > similarity + CONTRARY_MARGIN):
+            return InstructionCheck(
+                False,
+                f"That sounds like \u201c{contrary[worst]}\u201d (similarity "
+                f"{float(against[worst]):.2f}, against {similarity:.2f} for the nearest trained "
+                "instruction): not what the policy was trained to do; the robot was not "
+                "started." + try_this,
+                nearest,
+                similarity,
+            )
     return InstructionCheck(
         True,
         f"Nearest trained instruction: \u201c{nearest}\u201d (similarity {similarity:.2f}).",

@@ -131,6 +131,9 @@ class MjScene:
         root: scene-tree prefix of every node this drawer makes.
         face_budget: total faces kept for mesh geoms after decimation.
         geom_groups: geom groups to draw.
+        opacity: {geom name: opacity} drawn see-through in the browser only, whatever the
+            model's alpha (the occluder: opaque to the robot's camera, translucent here so
+            it does not hide the task from the person watching).
     """
 
     def __init__(
@@ -141,12 +144,18 @@ class MjScene:
         root: str = "/mujoco",
         face_budget: int = DEFAULT_FACE_BUDGET,
         geom_groups: tuple[int, ...] = DEFAULT_GEOM_GROUPS,
+        opacity: dict[str, float] | None = None,
     ) -> None:
         self.server = server
         self.model = model
         self.root = root
         self._geoms = drawn_geoms(model, geom_groups)
-        self._rgba = np.array([geom_rgba(model, g) for g in self._geoms]).reshape(-1, 4)
+        self._opacity: dict[int, float] = {}
+        for name, alpha in (opacity or {}).items():
+            geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+            if geom >= 0:
+                self._opacity[geom] = float(alpha)
+        self._rgba = self._colours()
         mesh_faces = sum(
             int(model.mesh_facenum[model.geom_dataid[g]])
             for g in self._geoms
@@ -180,7 +189,7 @@ class MjScene:
             mesh = geom_trimesh(self.model, g, self.face_ratio)
             if mesh is None:
                 continue
-            rgba = geom_rgba(self.model, g)
+            rgba = self._colour(g)
             flat = int(self.model.geom_type[g]) in (
                 mujoco.mjtGeom.mjGEOM_BOX,
                 mujoco.mjtGeom.mjGEOM_PLANE,
@@ -209,9 +218,16 @@ class MjScene:
 
     # ---- updating -----------------------------------------------------------------------
     def update(self, data: mujoco.MjData, force: bool = False) -> int:
+        """Send the poses of the bodies that moved since the last update (from MjData)."""
+        return self.update_poses(data.xpos, data.xquat, force)
+
+    def update_poses(self, xpos: np.ndarray, xquat: np.ndarray, force: bool = False) -> int:
         """Send the poses of the bodies that moved since the last update.
 
-        Colour or alpha changes in the model (an occluder made visible) are picked up too.
+        Args:
+            xpos, xquat: (nbody, 3) and (nbody, 4) body poses (MjData's, or a copy of them).
+
+        Colour or alpha changes in the model are picked up too.
 
         Returns:
             The number of body poses sent.
@@ -222,8 +238,8 @@ class MjScene:
             for body in self._bodies.values():
                 if not body.moving and body.last_pos is not None and not force:
                     continue
-                pos = np.array(data.xpos[body.body_id])
-                quat = np.array(data.xquat[body.body_id])
+                pos = np.array(xpos[body.body_id])
+                quat = np.array(xquat[body.body_id])
                 if (
                     not force
                     and body.last_pos is not None
@@ -237,8 +253,17 @@ class MjScene:
                 sent += 1
         return sent
 
+    def _colour(self, geom: int) -> np.ndarray:
+        rgba = geom_rgba(self.model, geom).copy()
+        if geom in self._opacity:
+            rgba[3] = self._opacity[geom]
+        return rgba
+
+    def _colours(self) -> np.ndarray:
+        return np.array([self._colour(g) for g in self._geoms]).reshape(-1, 4)
+
     def _refresh_colours(self) -> None:
-        rgba = np.array([geom_rgba(self.model, g) for g in self._geoms]).reshape(-1, 4)
+        rgba = self._colours()
         if np.array_equal(rgba, self._rgba):
             return
         changed = {

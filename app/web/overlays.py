@@ -1,9 +1,13 @@
-"""The policies' plans drawn in the scene as end-effector paths.
+"""The policies' plans drawn in the scene as the tool tip's future paths.
 
 At each replanning step: the N windows the running policy sampled, with `Compare` the other
 policy's windows from the same observation, the window generated h steps earlier (the
-condition of Diff-Control's transition model) and the path the end effector has executed.
-Each set is one line-segment node, so a replan costs a handful of messages.
+condition of Diff-Control's transition model) and the path the tool has executed. Lines are
+a fixed number of pixels wide (readable at any zoom), each window's end is marked with a
+dot, the executed window is drawn wider, and a label at each set's end names the method.
+MuJoCo's tools (the ladle's bowl, the drumstick) would hide paths drawn where the tool tip
+is, so every overlay is drawn a few centimetres towards the viewer (`offset`).
+Each set is one node, so a replan costs a handful of messages.
 """
 
 from __future__ import annotations
@@ -11,18 +15,23 @@ from __future__ import annotations
 import numpy as np
 import viser
 
-#: RGB per method, and the name of the colour the panel's legend uses.
+from app import catalogue
+from app.web.frame import Plan
+
+#: RGB per method, and the name of the colour the legend uses (the catalogue's).
 METHOD_COLORS: dict[str, tuple[tuple[int, int, int], str]] = {
-    # Lines are drawn unlit and come out lighter than these values: keep them saturated.
-    "diff_control": ((0, 50, 220), "blue"),
-    "diffusion_policy": ((235, 75, 0), "orange"),
-    "image_bc": ((0, 140, 40), "green"),
-    "modattn": ((120, 20, 170), "purple"),
-    "bcz_lstm": ((0, 130, 130), "teal"),
-    "expert": ((90, 90, 90), "grey"),
+    name: (catalogue.method(name).colour, catalogue.method(name).colour_name)
+    for name in (*catalogue.method_names(), "expert")
 }
 EXECUTED_COLOR = ((20, 20, 20), "black")
 PREVIOUS_COLOR = ((220, 0, 120), "pink")
+#: Widths in screen pixels.
+SAMPLE_PX = 3.0
+CHOSEN_PX = 7.0
+PATH_PX = 4.0
+PREVIOUS_PX = 5.0
+#: Diameter of the dot at each window's end, metres.
+END_DOT = 0.014
 
 
 def method_color(method: str) -> tuple[int, int, int]:
@@ -34,7 +43,7 @@ def color_name(method: str) -> str:
 
 
 def window_segments(windows: np.ndarray) -> np.ndarray:
-    """(N, W, >=3) windows of end-effector poses -> (N * (W - 1), 2, 3) line segments."""
+    """(N, W, >=3) windows of tool poses -> (N * (W - 1), 2, 3) line segments."""
     xyz = np.asarray(windows, dtype=np.float32)[..., :3]
     if xyz.ndim == 2:
         xyz = xyz[None]
@@ -48,37 +57,63 @@ def path_segments(points: np.ndarray) -> np.ndarray:
 
 
 class PlanOverlay:
-    """Line-segment nodes for the sampled windows, the previous window and the executed path.
+    """Scene nodes for the sampled windows, the previous window and the executed path.
 
     Args:
         server: where to draw.
         root: scene-tree prefix of the nodes.
-        thickness: line width in metres.
     """
 
-    def __init__(
-        self, server: viser.ViserServer, root: str = "/plans", thickness: float = 0.003
-    ) -> None:
+    def __init__(self, server: viser.ViserServer, root: str = "/plans") -> None:
         self.server = server
         self.root = root
-        self.thickness = thickness
-        self._nodes: dict[str, viser.SceneNodeHandle] = {}
+        self.offset = np.zeros(3, dtype=np.float32)
+        self._nodes: dict[str, object] = {}
+        #: Line segments (or dots, labels) per drawn set: what is on screen, for tests.
         self.visible_sets: dict[str, int] = {}
+        self._plan: Plan | None = None
 
-    def _lines(
-        self, key: str, segments: np.ndarray, color: tuple[int, int, int], thickness: float
-    ) -> None:
+    def set_offset(self, offset: np.ndarray) -> None:
+        """Draw every overlay shifted by `offset` (3,) metres (towards the viewer)."""
+        self.offset = np.asarray(offset, dtype=np.float32)
+        if self._plan is not None:
+            plan, self._plan = self._plan, None
+            self.show_plan(plan)
+
+    # ---- node helpers -------------------------------------------------------------------
+    def _lines(self, key: str, segments: np.ndarray, color, px: float) -> None:
         if len(segments) == 0:
             self._clear(key)
             return
         # Same name replaces the node in every browser: one message per set.
         self._nodes[key] = self.server.scene.add_line_segments(
             f"{self.root}/{key}",
-            points=segments,
+            points=segments + self.offset,
             colors=np.broadcast_to(np.array(color, dtype=np.uint8), segments.shape).copy(),
-            thickness=thickness,
+            thickness=px,
+            thickness_units="screen",
         )
         self.visible_sets[key] = len(segments)
+
+    def _dots(self, key: str, points: np.ndarray, color) -> None:
+        self._nodes[key] = self.server.scene.add_point_cloud(
+            f"{self.root}/{key}",
+            points=np.asarray(points, dtype=np.float32) + self.offset,
+            colors=np.array(color, dtype=np.uint8),
+            point_size=END_DOT,
+            point_shape="circle",
+            point_shading="flat",
+        )
+        self.visible_sets[key] = len(points)
+
+    def _label(self, key: str, text: str, position: np.ndarray) -> None:
+        self._nodes[key] = self.server.scene.add_label(
+            f"{self.root}/{key}",
+            text,
+            position=tuple(float(v) for v in np.asarray(position) + self.offset),
+            anchor="center-left",
+        )
+        self.visible_sets[key] = 1
 
     def _clear(self, key: str) -> None:
         node = self._nodes.pop(key, None)
@@ -86,48 +121,63 @@ class PlanOverlay:
             node.remove()
         self.visible_sets.pop(key, None)
 
-    def show_plan(
-        self,
-        method: str,
-        samples: np.ndarray | None,
-        compare_method: str | None = None,
-        compare_samples: np.ndarray | None = None,
-        prev_window: np.ndarray | None = None,
-    ) -> None:
-        """Draw one replan. samples, compare_samples: (N, W, A); prev_window: (W, A)."""
+    def _show_set(self, key: str, method: str, label: str, samples: np.ndarray | None) -> None:
+        if samples is None or len(samples) == 0:
+            for part in ("", "_chosen", "_ends", "_label"):
+                self._clear(key + part)
+            return
+        samples = np.asarray(samples)
+        self._lines(key, window_segments(samples), method_color(method), SAMPLE_PX)
+        self._dots(key + "_ends", samples[:, -1, :3], method_color(method))
+        # The label sits past the lowest end point, clear of the bundle.
+        ends = samples[:, -1, :3]
+        self._label(key + "_label", label, ends[np.argmin(ends[:, 2])] + [0.02, 0.0, 0.0])
+
+    # ---- what the view calls ------------------------------------------------------------
+    def show_plan(self, plan: Plan | None, labels: dict[str, str] | None = None) -> None:
+        """Draw one replan (None clears the windows, keeps the path)."""
+        if plan is self._plan:
+            return
+        self._plan = plan
+        labels = labels or {}
         with self.server.atomic():
-            if samples is None:
-                self._clear("samples")
-            else:
-                self._lines(
-                    "samples", window_segments(samples), method_color(method), self.thickness
-                )
-            if compare_samples is None or compare_method is None:
-                self._clear("compare")
-            else:
-                self._lines(
-                    "compare",
-                    window_segments(compare_samples),
-                    method_color(compare_method),
-                    self.thickness,
-                )
-            if prev_window is None:
+            if plan is None:
+                for key in list(self._nodes):
+                    if key != "executed":
+                        self._clear(key)
+                return
+            self._show_set(
+                "samples", plan.method, labels.get(plan.method, plan.method), plan.samples
+            )
+            # The window that is executed, drawn over its bundle.
+            self._lines(
+                "samples_chosen",
+                window_segments(plan.samples[:1]),
+                method_color(plan.method),
+                CHOSEN_PX,
+            )
+            compare = plan.compare_method
+            self._show_set(
+                "compare",
+                compare or "",
+                labels.get(compare or "", compare or ""),
+                plan.compare_samples if compare else None,
+            )
+            if plan.prev_window is None:
                 self._clear("previous")
             else:
                 self._lines(
-                    "previous",
-                    window_segments(prev_window),
-                    PREVIOUS_COLOR[0],
-                    self.thickness * 1.6,
+                    "previous", window_segments(plan.prev_window), PREVIOUS_COLOR[0], PREVIOUS_PX
                 )
 
-    def show_path(self, points: np.ndarray) -> None:
-        """The executed end-effector path, (T, 3)."""
-        if len(points) < 2:
+    def show_path(self, points: np.ndarray | None) -> None:
+        """The executed tool path, (T, 3)."""
+        if points is None or len(points) < 2:
             self._clear("executed")
             return
-        self._lines("executed", path_segments(points), EXECUTED_COLOR[0], self.thickness * 1.3)
+        self._lines("executed", path_segments(points), EXECUTED_COLOR[0], PATH_PX)
 
     def clear(self) -> None:
+        self._plan = None
         for key in list(self._nodes):
             self._clear(key)

@@ -1,8 +1,14 @@
-"""The control panel: what a person sets and reads, in the order it appears on the page.
+"""The robot tasks' control panel: what a person sets and reads, in the order it appears.
 
-Widgets are made in order and wired to the shared `Session` next to where they are made.
-Callbacks run on viser's thread pool; they never touch the simulation directly but submit
-commands to it. Labels here are what the tests and the docs refer to.
+The page opens ready to make its point: Diff-Control selected with Compare (Diffusion
+Policy) on, the task's first instruction typed in, a close-up view of the task; one click on
+Run shows both methods' sampled windows, in the scene and in the live plot. The first screen
+holds what a run is watched with (the buttons, the robot camera, the plot and how far apart
+each method's samples are, the legend); the readouts and the policy settings follow.
+
+Widgets are made in order and wired next to where they are made. Callbacks run on viser's
+thread pool and only submit commands to the `Session`; what the panel shows comes from the
+frames the session publishes (`draw`). Labels here are what the tests and the docs refer to.
 """
 
 from __future__ import annotations
@@ -13,27 +19,44 @@ import threading
 import numpy as np
 import viser
 
+from app.web.frame import Frame, Plan
 from app.web.instructions import check_instruction
 from app.web.overlays import EXECUTED_COLOR, PREVIOUS_COLOR, color_name
+from app.web.plot import WindowPlot
 from app.web.policies import LABEL_METHODS, METHOD_LABELS, compare_partner
-from app.web.session import LABEL_TASKS, TASK_LABELS, Readouts, Session
+from app.web.session import MAX_DENOISING_STEPS, MAX_SAMPLES, Session
+from app.web.tasks import LABEL_TASKS, TASK_LABELS, TASKS
 
 _UNAVAILABLE = " (unavailable)"
-#: Camera presets: the whole scene, or the task from the side, where the windows' up and
-#: down (the drum's strike or lift) are easiest to tell apart.
-VIEWS = ("Overview", "Close-up (side)")
+#: Camera presets: the task from the side, where the windows' up and down (the drum's strike
+#: or hover, the ladle's dip) are easiest to tell apart, or the whole scene.
+VIEWS = ("Close-up (side)", "Overview")
+#: The camera image is enlarged to this many pixels (nearest neighbour: the policy's pixels).
+CAMERA_PX = 192
+BLOCKED_RGB = np.array([230, 20, 20], dtype=np.uint8)
 
 
 def _trained_instructions(task: str) -> tuple[str, ...]:
-    from scenes.config import task_config
+    from app import catalogue
 
-    return tuple(task_config(task).instructions)
+    return tuple(catalogue.task(task).instructions)
 
 
 def _default_encoder():
     from policy.language import get_text_encoder
 
     return get_text_encoder()
+
+
+def camera_picture(image: np.ndarray, blocked: bool) -> np.ndarray:
+    """The policy's (H, W, 3) frame enlarged for the panel; a red frame marks it blocked."""
+    scale = max(1, CAMERA_PX // max(image.shape[:2]))
+    big = np.repeat(np.repeat(np.asarray(image, dtype=np.uint8), scale, axis=0), scale, axis=1)
+    if blocked:
+        big = big.copy()
+        edge = max(4, big.shape[0] // 24)
+        big[:edge], big[-edge:], big[:, :edge], big[:, -edge:] = (BLOCKED_RGB,) * 4
+    return big
 
 
 class Panel:
@@ -55,6 +78,8 @@ class Panel:
         self._instructions = instructions or _trained_instructions
         self._image_key: tuple | None = None
         self._syncing = threading.local()
+        self._drawn_plan: Plan | None = None
+        self._shown_task: str | None = None
         gui = server.gui
 
         self.task = gui.add_dropdown(
@@ -68,26 +93,56 @@ class Panel:
             self.feedback.content = f"Loading {self.task.value} ..."
             session.request_task(LABEL_TASKS[self.task.value])
 
-        self.instruction = gui.add_text("Instruction", initial_value="")
+        self.instruction = gui.add_text(
+            "Instruction", initial_value=TASKS[session.task].first_instruction
+        )
         self.run = gui.add_button("Run", icon=viser.Icon.PLAYER_PLAY)
         self.run.on_click(lambda event: self.on_run())
         self.feedback = gui.add_markdown("")
+        self.message = gui.add_markdown("")
 
-        self.pause = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
+        self.pause = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE, disabled=True)
 
         @self.pause.on_click
         def _(event: viser.GuiEvent) -> None:
+            if self.pause.disabled:
+                return
             session.request_pause(self.pause.label == "Pause").result(10)
-            self.update_readouts(session.readouts())
+            self.draw(session.sync())
 
         self.reset = gui.add_button("Reset", icon=viser.Icon.REFRESH)
 
         @self.reset.on_click
         def _(event: viser.GuiEvent) -> None:
             session.request_reset().result(30)
-            self.instruction.value = getattr(session.unwrapped, "instruction", "") or ""
-            self.feedback.content = "Reset: a new episode."
+            self.feedback.content = "Reset: a new episode (the instruction is kept)."
+            self.draw(session.sync())
 
+        self.camera = gui.add_image(
+            np.zeros((CAMERA_PX, CAMERA_PX, 3), np.uint8),
+            label="Robot camera (what the policy sees)",
+            format="png",
+        )
+        self.occlude = gui.add_checkbox(
+            "Occlude camera",
+            initial_value=False,
+            hint="Blocks the robot's camera (the board is see-through here, opaque to the "
+            "policy). Reset clears it.",
+        )
+
+        @self.occlude.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if self._is_syncing():
+                return
+            try:
+                session.request_occluded(bool(self.occlude.value)).result(10)
+            except Exception as exc:
+                self.feedback.content = f"Occlude camera: {exc}"
+
+        self.plot = WindowPlot(server)
+        self.spread = gui.add_markdown("")
+        self.legend = gui.add_markdown("")
+        self.hint = gui.add_markdown("")
         # Where every tab's camera looks; the server wires it (it knows the scene).
         self.view = gui.add_dropdown("View", options=VIEWS, initial_value=VIEWS[0])
 
@@ -100,10 +155,12 @@ class Panel:
             self.gap = gui.add_text("Execution gap (cm)", initial_value="", disabled=True)
             self.latency = gui.add_text("Policy latency (ms)", initial_value="", disabled=True)
             self.stream = gui.add_text("Stream / real time", initial_value="", disabled=True)
-        self.message = gui.add_markdown("")
 
-        with gui.add_folder("Policy"):
-            self.policy = gui.add_dropdown("Policy", options=("Expert",), initial_value="Expert")
+        self.policy_folder = gui.add_folder("Policy")
+        with self.policy_folder:
+            self.policy = gui.add_dropdown(
+                "Policy", options=tuple(METHOD_LABELS.values()), initial_value="Expert"
+            )
 
             @self.policy.on_update
             def _(event: viser.GuiEvent) -> None:
@@ -112,44 +169,32 @@ class Panel:
                 self.on_policy(self.policy.value)
 
             self.availability = gui.add_markdown("")
-            self.compare = gui.add_checkbox("Compare", initial_value=False)
+            self.compare = gui.add_checkbox(
+                "Compare",
+                initial_value=session.options.compare,
+                hint="Also sample the other diffusion method from the same observation.",
+            )
 
             @self.compare.on_update
             def _(event: viser.GuiEvent) -> None:
                 session.set_options(compare=bool(self.compare.value))
-                self._show_legend()
 
             self.samples = gui.add_slider(
-                "Samples", min=1, max=32, step=1, initial_value=session.num_samples
+                "Samples",
+                min=1,
+                max=MAX_SAMPLES,
+                step=1,
+                initial_value=session.options.num_samples,
             )
-            self.samples.on_update(
-                lambda event: session.set_options(num_samples=int(self.samples.value))
-            )
+            self.samples.on_update(lambda event: self._set_option("num_samples", self.samples))
             # Until it is moved, each policy uses its own configured number of steps.
             self.denoising = gui.add_slider(
-                "Denoising steps", min=1, max=100, step=1, initial_value=10
+                "Denoising steps", min=1, max=MAX_DENOISING_STEPS, step=1, initial_value=10
             )
             self.denoising.on_update(
-                lambda event: session.set_options(denoising_steps=int(self.denoising.value))
+                lambda event: self._set_option("denoising_steps", self.denoising)
             )
-            self.legend = gui.add_markdown("")
-
-        self.occlude = gui.add_checkbox("Occlude camera", initial_value=False)
-
-        @self.occlude.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if self._is_syncing():
-                return
-            try:
-                session.request_occluded(bool(self.occlude.value)).result(10)
-            except Exception as exc:
-                self.feedback.content = f"Occlude camera: {exc}"
-
-        self.camera = gui.add_image(
-            np.zeros((96, 96, 3), np.uint8), label="Robot camera", format="png"
-        )
-
-        self.task_changed()
+        self.task_changed(session.task)
 
     # ---- callbacks ----------------------------------------------------------------------
     def encoder(self):
@@ -161,13 +206,17 @@ class Panel:
         """Check the instruction; start the selected policy if it passes. Returns whether a
         run was started."""
         session = self.session
-        task = session.task
-        if task == "cosine":
+        task = session.frame.task
+        if not TASKS[task].robot:
             self.feedback.content = "The cosine toy has no instruction: move the **Phase** slider."
             return False
         try:
             check = check_instruction(
-                self.instruction.value, self._instructions(task), self.encoder()
+                self.instruction.value,
+                self._instructions(task),
+                self.encoder(),
+                count=TASKS[task].count,
+                contrary=TASKS[task].contrary,
             )
         except Exception as exc:  # the encoder could not load: say so, keep the server up
             self.feedback.content = f"The instruction could not be embedded: {exc}"
@@ -181,44 +230,56 @@ class Panel:
         except Exception as exc:
             self.feedback.content = f"{check.message}\n\nCould not start: {exc}"
             return False
-        self.update_readouts(session.readouts())
+        self.draw(session.sync())
         return True
 
     def on_policy(self, label: str) -> None:
         method = LABEL_METHODS[label.removesuffix(_UNAVAILABLE)]
-        why = self.session.policies.available(self.session.task).get(method)
+        task = self.session.frame.task
+        why = self.session.policies.available(task).get(method)
         if why is not None:
             self.feedback.content = f"{METHOD_LABELS[method]} is unavailable: {why}."
             with self._sync():
-                self.policy.value = self._method_label(self.session.method)
+                self.policy.value = self._method_label(self.session.options.method)
             return
         self.session.set_options(method=method)
-        self._show_legend()
+        self._show_legend(self.session.frame, method)
+
+    def refused(self, why: str) -> None:
+        """A value a browser sent was refused or clamped (from `GuiGate`)."""
+        self.feedback.content = f"Refused: {why}"
+
+    def _set_option(self, name: str, handle) -> None:
+        try:
+            self.session.set_options(**{name: int(handle.value)})
+        except ValueError as exc:  # a value set from Python outside the bounds
+            self.feedback.content = str(exc)
 
     # ---- updates from the session -------------------------------------------------------
-    def task_changed(self) -> None:
+    def task_changed(self, task: str) -> None:
         """Refill the task-dependent widgets (policies, visibility, instruction)."""
         session = self.session
-        task = session.task
+        self._shown_task = task
         available = session.policies.available(task)
+        robot = TASKS[task].robot
         with self._sync():
             self.task.value = TASK_LABELS[task]
             options = [self._method_label(m, available) for m in METHOD_LABELS]
-            if task == "cosine":
+            if not robot:
                 options = [o for o in options if not o.startswith("Expert")]
             self.policy.options = tuple(options)
-            self.policy.value = self._method_label(session.method, available)
-            self.occlude.value = bool(getattr(session.unwrapped, "occluded", False))
+            self.policy.value = self._method_label(session.options.method, available)
+            self.compare.value = session.options.compare
+            self.occlude.value = False
         by_reason: dict[str, list[str]] = {}
         for m, why in available.items():
-            if why is not None and not (task == "cosine" and m == "expert"):
+            if why is not None and m != "expert":
                 # "no checkpoint for duck (expected /path/...)": the path is for the docs.
                 short = re.sub(r"\s*\(expected [^)]*\)", "", why)
                 by_reason.setdefault(short, []).append(METHOD_LABELS[m])
         self.availability.content = "\n".join(
             f"Unavailable: {', '.join(names)} ({why})." for why, names in by_reason.items()
         )
-        robot = task != "cosine"
         for handle in (
             self.readouts,
             self.view,
@@ -230,68 +291,110 @@ class Panel:
             self.camera,
             self.policy,
             self.compare,
+            self.availability,
+            self.plot.handle,
+            self.spread,
+            self.legend,
+            self.message,
         ):
             handle.visible = robot
         self.hits.visible = task == "drum"
         self.duck_height.visible = task == "duck"
-        self.instruction.value = getattr(session.unwrapped, "instruction", "") or ""
+        self.instruction.value = TASKS[task].first_instruction
         self.feedback.content = (
-            f"**{TASK_LABELS[task]}**: type an instruction and press **Run**." if robot else ""
+            f"**{TASK_LABELS[task]}**: press **Run** to watch Diff-Control (blue) and "
+            "Diffusion Policy (orange) sample windows from the same observation."
+            if robot
+            else ""
         )
         self._image_key = None
-        self._show_legend()
+        self._drawn_plan = None
+        self.plot.show(task, None, METHOD_LABELS)
+        self.spread.content = ""
+        self._show_legend(self.session.frame, session.options.method)
 
-    def update_readouts(self, r: Readouts) -> None:
-        self.status.value = r.status
-        if r.hits is not None:
-            self.hits.value = str(r.hits)
-        self.duck_height.value = "" if r.duck_height is None else f"{100 * r.duck_height:.1f}"
-        self.elapsed.value = f"{r.elapsed:.1f}"
-        self.gap.value = "" if r.execution_gap_cm is None else f"{r.execution_gap_cm:.2f}"
-        self.latency.value = "" if r.latency_ms is None else f"{r.latency_ms:.0f}"
-        rtf = "" if r.realtime_factor is None else f", {r.realtime_factor:.2f}x real time"
-        self.stream.value = ("paused" if r.stream_hz <= 0 else f"{r.stream_hz:.1f} Hz") + rtf
-        paused = r.status == "paused"
+    def draw(self, frame: Frame) -> None:
+        """Show one published frame (called on the simulation thread)."""
+        if frame.task != self._shown_task or not TASKS[frame.task].robot:
+            return
+        self.status.value = frame.status
+        if frame.hits is not None:
+            self.hits.value = f"{frame.hits} of 3"
+        self.duck_height.value = (
+            "" if frame.duck_height is None else f"{100 * frame.duck_height:.1f}"
+        )
+        self.elapsed.value = f"{frame.elapsed:.1f}"
+        self.gap.value = "" if frame.execution_gap_cm is None else f"{frame.execution_gap_cm:.2f}"
+        self.latency.value = "" if frame.latency_ms is None else f"{frame.latency_ms:.0f}"
+        rtf = "" if frame.realtime_factor is None else f", {frame.realtime_factor:.2f}x real time"
+        browser = "" if frame.browser_hz is None else f", browser draws {frame.browser_hz:.1f}/s"
+        stream = "paused" if frame.stream_hz <= 0 else f"{frame.stream_hz:.1f} Hz"
+        self.stream.value = stream + rtf + browser
+        paused = frame.status == "paused"
         if self.pause.label != ("Resume" if paused else "Pause"):
             self.pause.label = "Resume" if paused else "Pause"
             self.pause.icon = viser.Icon.PLAYER_PLAY if paused else viser.Icon.PLAYER_PAUSE
-        self.message.content = r.message
+        self.pause.disabled = not frame.running
+        self.message.content = frame.message
+        self.hint.content = frame.hint
+        if self.occlude.value != frame.occluded:
+            with self._sync():
+                self.occlude.value = frame.occluded
+        self._show_camera(frame)
+        if frame.plan is not self._drawn_plan:
+            self._drawn_plan = frame.plan
+            self.plot.show(frame.task, frame.plan, METHOD_LABELS)
+            self.spread.content = spread_text(frame)
+            self._show_legend(frame, frame.method)
 
-    def update_camera(self, image: np.ndarray | None) -> None:
-        """Show the policy's camera frame (H, W, 3) uint8 if it changed."""
-        if image is None:
+    def _show_camera(self, frame: Frame) -> None:
+        if frame.image is None:
             return
-        key = (image.shape, hash(image.tobytes()))
+        key = (id(frame.image), frame.occluded)
         if key != self._image_key:
             self._image_key = key
-            # Nearest-neighbour enlargement: the same pixels the policy sees, big enough to read.
-            scale = max(1, 192 // max(image.shape[:2]))
-            self.camera.image = np.repeat(np.repeat(image, scale, axis=0), scale, axis=1)
+            self.camera.image = camera_picture(frame.image, frame.occluded)
+            self.camera.label = (
+                "Robot camera: BLOCKED by the occluder (red frame)"
+                if frame.occluded
+                else "Robot camera (what the policy sees)"
+            )
 
     # ---- helpers ------------------------------------------------------------------------
     def _method_label(self, method: str, available: dict | None = None) -> str:
         if available is None:
-            available = self.session.policies.available(self.session.task)
+            available = self.session.policies.available(self.session.frame.task)
         label = METHOD_LABELS[method]
         return label if available.get(method) is None else label + _UNAVAILABLE
 
-    def _show_legend(self) -> None:
-        method = self.session.method
-        if method == "expert":
-            lines = ["Expert: the scripted demonstrator (no sampled windows)"]
-        else:
-            lines = [f"{color_name(method)}: {METHOD_LABELS[method]}'s sampled windows"]
-        if self.compare.value and self.session.task != "cosine":
+    def _show_legend(self, frame: Frame, method: str) -> None:
+        """The colours of what is drawn now (or will be at the first replan)."""
+        plan = frame.plan
+        lines = []
+        if method == "expert" and (plan is None or frame.method == "expert"):
+            lines.append("Expert: the scripted demonstrator (no sampled windows)")
+        elif plan is None:
+            lines.append(
+                f"{color_name(method)}: {METHOD_LABELS[method]}'s sampled windows "
+                "(from the first replan on)"
+            )
             other = compare_partner(method)
-            lines.append(f"{color_name(other)}: {METHOD_LABELS[other]}'s windows (Compare)")
-        if self.session.task == "cosine":
-            lines = [
-                f"{color_name('diffusion_policy')}: Diffusion Policy's windows (upper curve)",
-                f"{color_name('diff_control')}: Diff-Control's windows (lower curve)",
-            ]
-        lines.append(f"{PREVIOUS_COLOR[1]}: the previous window (Diff-Control's condition)")
-        if self.session.task != "cosine":
-            lines.append(f"{EXECUTED_COLOR[1]}: the executed end-effector path")
+            if self.compare.value:
+                lines.append(f"{color_name(other)}: {METHOD_LABELS[other]}'s (Compare)")
+        else:
+            lines.append(
+                f"{color_name(plan.method)}: {METHOD_LABELS[plan.method]}'s "
+                f"{len(plan.samples)} sampled windows; the thick one is executed"
+            )
+            if plan.compare_samples is not None and plan.compare_method is not None:
+                lines.append(
+                    f"{color_name(plan.compare_method)}: {METHOD_LABELS[plan.compare_method]}'s "
+                    f"{len(plan.compare_samples)} from the same observation (Compare)"
+                )
+            if plan.prev_window is not None:
+                lines.append(f"{PREVIOUS_COLOR[1]}: the previous window (Diff-Control's condition)")
+        if frame.path is not None and len(frame.path) >= 2:
+            lines.append(f"{EXECUTED_COLOR[1]}: the path the tool has executed")
         self.legend.content = "\n".join(f"- {line}" for line in lines)
 
     def _is_syncing(self) -> bool:
@@ -308,3 +411,20 @@ class Panel:
                 panel._syncing.on = False
 
         return _Guard()
+
+
+def spread_text(frame: Frame) -> str:
+    """How far apart each method's samples of the drawn replan are, in the task's words."""
+    plan = frame.plan
+    if plan is None:
+        return ""
+    view = TASKS[frame.task]
+    target = None if plan.target is None else np.asarray(plan.target)
+    lines = [f"**At step {plan.step}** ({plan.step * 0.1:.1f} s):"]
+    sets = [(plan.method, plan.samples)]
+    if plan.compare_method is not None and plan.compare_samples is not None:
+        sets.append((plan.compare_method, plan.compare_samples))
+    for method, samples in sets:
+        spread = view.spread(np.asarray(samples), target, None)
+        lines.append(f"- {METHOD_LABELS[method]} ({color_name(method)}): {spread.text}")
+    return "\n".join(lines)

@@ -10,14 +10,15 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-#: Method names as they appear in the panel, in the panel's order.
+from app import catalogue
+
+#: The panel's order: the method the project is about, the stateless diffusion policy it is
+#: compared with, the other baselines, the scripted expert.
+_ORDER = ("diff_control", "diffusion_policy")
+#: Method names as they appear in the panel (labels from the catalogue), in the panel's order.
 METHOD_LABELS: dict[str, str] = {
-    "diff_control": "Diff-Control",
-    "diffusion_policy": "Diffusion Policy",
-    "image_bc": "Image-BC",
-    "modattn": "ModAttn",
-    "bcz_lstm": "BC-Z LSTM",
-    "expert": "Expert",
+    name: catalogue.method(name).label
+    for name in (*_ORDER, *(m for m in catalogue.method_names() if m not in _ORDER), "expert")
 }
 LABEL_METHODS = {label: method for method, label in METHOD_LABELS.items()}
 

@@ -1,11 +1,13 @@
 """The one simulation a demo server shares between all its browser tabs.
 
-A background thread owns the environment (MuJoCo data and its offscreen GL context belong to
-the thread that made them) and steps physics and policy at the control rate in real time.
-Everything else talks to it through `submit`, which queues a command for that thread and
-returns a future; the state the panel reads is guarded by `lock`. Drawing is delegated to a
-`view` (the viser scene and panel) called from the same thread, at a rate that adapts so the
-simulation never falls behind real time to feed a slow browser.
+Data flows one way. A background thread (the simulation loop) owns the environment (MuJoCo
+data and the camera's GL context belong to the thread that made them) and advances the run's
+`app.episode.Episode` one control step per tick, in real time. Each tick it publishes one
+immutable `Frame` (`app/web/frame.py`); the view only draws frames, at a rate that follows
+what the browsers actually draw. The panel talks to the loop only through `submit` (a command
+queued for the loop's thread, with a future) and `set_options` (a new immutable `Options`).
+The windows a person sees but the arm does not execute are sampled on the overlay sampler's
+thread (`app/web/sampler.py`), never on viser's callback threads or in the control loop.
 """
 
 from __future__ import annotations
@@ -15,84 +17,68 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from concurrent.futures import Future
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
 
+from app import catalogue
+from app.episode import Episode, ExpertDriver, PolicyDriver, SamplerSettings
+from app.web.frame import Frame, Plan, frozen
 from app.web.policies import METHOD_LABELS, PolicyBook, compare_partner
-from app.web.streaming import StreamRate
+from app.web.sampler import OverlayRequest, OverlaySampler, clamp_denoising
+from app.web.streaming import BrowserReports, StreamRate
+from app.web.tasks import TASKS, failure_reason
 
-TASK_LABELS: dict[str, str] = {"duck": "Duck scoop", "drum": "Drum beats", "cosine": "Cosine toy"}
-LABEL_TASKS = {label: task for task, label in TASK_LABELS.items()}
 #: Ticks of the thread while no run is going: commands and drags still show promptly.
 IDLE_DT = 0.05
+#: Below this real-time factor the page says the world runs slow and what would help.
+SLOW_REALTIME = 0.9
+#: Points of the executed path kept (60 s at 10 Hz).
+PATH_POINTS = 600
+#: Slider bounds shared by the panel's widgets and the server-side checks.
+MAX_SAMPLES = 32
+MAX_DENOISING_STEPS = 100
 
 
-@dataclass
-class Plan:
-    """What a policy planned at one replanning step, for the overlays.
+@dataclass(frozen=True)
+class Options:
+    """What the panel has set (replaced as a whole, never changed in place).
 
     Attributes:
-        method: the running policy.
-        samples: (N, W, A) its sampled windows; samples[0] is the one executed.
-        compare_method: the other policy, if `Compare` is on and it is available.
-        compare_samples: (N, W, A) that policy's windows from the same observation.
-        prev_window: (W, A) the window generated h steps earlier, Diff-Control's condition.
-        step: control step of the episode at which it was made.
+        method: the policy the next Run starts.
+        num_samples: windows sampled and drawn per replan (the first is executed).
+        denoising_steps: inference steps of the diffusion methods (None: each policy's own).
+        compare: also sample the other diffusion method at each replan.
     """
 
     method: str
-    samples: np.ndarray
-    compare_method: str | None = None
-    compare_samples: np.ndarray | None = None
-    prev_window: np.ndarray | None = None
-    step: int = 0
+    num_samples: int = 8
+    denoising_steps: int | None = None
+    compare: bool = True
 
-
-@dataclass
-class Readouts:
-    """What the panel shows, copied out under the lock."""
-
-    task: str
-    status: str
-    message: str
-    method: str
-    hits: int | None = None
-    duck_height: float | None = None
-    elapsed: float = 0.0
-    execution_gap_cm: float | None = None
-    latency_ms: float | None = None
-    realtime_factor: float | None = None
-    stream_hz: float = 0.0
-    steps: int = 0
-    occluded: bool = False
+    def __post_init__(self) -> None:
+        if self.method not in METHOD_LABELS:
+            raise ValueError(f"Unknown method {self.method!r}.")
+        if not 1 <= int(self.num_samples) <= MAX_SAMPLES:
+            raise ValueError(f"Samples should be 1 to {MAX_SAMPLES}, got {self.num_samples}.")
+        steps = self.denoising_steps
+        if steps is not None and not 1 <= int(steps) <= MAX_DENOISING_STEPS:
+            raise ValueError(f"Denoising steps should be 1 to {MAX_DENOISING_STEPS}, got {steps}.")
 
 
 class View(Protocol):
-    """What the session calls on its drawing side (from the simulation thread)."""
+    """The drawing side (called on the simulation thread)."""
 
-    def task_changed(self, session: Session) -> None: ...
+    def world_changed(self, task: str, model) -> None:
+        """A new world (a task change): `model` is its MjModel, None for the cosine toy."""
 
-    def frame(self, session: Session) -> None: ...
-
-    def plan(self, session: Session, plan: Plan) -> None: ...
-
-
-def default_policy_obs(env_obs: dict[str, np.ndarray], lang: np.ndarray) -> dict[str, np.ndarray]:
-    """The policy's observation from the environment's: used until `app.observation` exists."""
-    try:
-        from app.observation import policy_obs
-    except ImportError:
-        return {"state": env_obs["ee_pose"], "image": env_obs["image"], "lang": lang}
-    return policy_obs(env_obs, lang)
+    def draw(self, frame: Frame) -> None: ...
 
 
 def default_make_env(task: str):
-    import scenes
-
-    return scenes.make(task)
+    return catalogue.task(task).make_env()
 
 
 def default_expert(env) -> Callable:
@@ -101,14 +87,22 @@ def default_expert(env) -> Callable:
     return scenes.expert(env)
 
 
+class _FixedEmbedding:
+    """An encoder that returns the embedding the instruction gate already computed."""
+
+    def __init__(self, embedding: np.ndarray) -> None:
+        self.embedding = np.asarray(embedding, dtype=np.float32)
+
+    def encode(self, texts):
+        return np.stack([self.embedding for _ in texts])
+
+
 @dataclass
 class _Run:
+    id: int
     method: str
-    instruction: str
-    embedding: np.ndarray | None
-    executor: Any = None
-    expert: Callable | None = None
-    pending: list[np.ndarray] = field(default_factory=list)
+    episode: Episode
+    executor: Any = None  # the running policy's executor (None for the expert)
 
 
 class Session:
@@ -119,9 +113,8 @@ class Session:
         policies: which policies exist and their executors.
         view: the drawing side; None draws nothing (used by tests of the session alone).
         stream_hz: most frames per second sent to browsers; 0 pauses streaming.
-        make_env: `make_env(task) -> gymnasium.Env`, `scenes.make` by default.
+        make_env: `make_env(task) -> gymnasium.Env`.
         expert: `expert(env) -> callable(obs, info) -> action`, `scenes.expert` by default.
-        policy_obs: maps (env obs, language embedding) to the policy's observation.
     """
 
     def __init__(
@@ -132,51 +125,52 @@ class Session:
         stream_hz: float = 10.0,
         make_env: Callable = default_make_env,
         expert: Callable = default_expert,
-        policy_obs: Callable = default_policy_obs,
     ) -> None:
-        if task not in TASK_LABELS:
-            raise ValueError(f"Unknown task {task!r}; expected one of {', '.join(TASK_LABELS)}.")
-        self.lock = threading.RLock()
+        if task not in TASKS:
+            raise ValueError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
         self.policies = policies or PolicyBook()
         self.view = view
         self.rate = StreamRate(stream_hz)
+        self.browsers = BrowserReports()
+        self.sampler = OverlaySampler()
         self._make_env = make_env
         self._make_expert = expert
-        self._policy_obs = policy_obs
         self._commands: queue.Queue[tuple[Callable, tuple, Future]] = queue.Queue()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._duck_target: np.ndarray | None = None
+        self._duck_target: tuple[np.ndarray, Future | None] | None = None
+        self._duck_lock = threading.Lock()
         self._dirty = True
-        # One worker draws the overlays' extra samples, off the control loop.
-        self._overlay_pool = ThreadPoolExecutor(
-            max_workers=1, thread_name_prefix="diffcontrol-overlay"
-        )
-        self._overlay_busy = False
-        self._overlay_request: tuple | None = None
-        self._overlay_lock = threading.Lock()
-        self._overlay_executors: dict[tuple, Any] = {}
 
+        self.options = Options(method=_first_method(self.policies.available(task), task))
+        # Everything below is the simulation thread's (read by tests after `sync`).
         self.task = task
         self.env = None
+        self.world = 0
         self.obs: dict[str, np.ndarray] | None = None
         self.info: dict[str, Any] = {}
         self.status = "idle"
         self.message = ""
-        self.method = "expert" if task != "cosine" else "diff_control"
-        self.num_samples = 8
-        self.denoising_steps: int | None = None
-        self.compare = False
-        self.steps = 0
         self.run: _Run | None = None
-        self.last_plan: Plan | None = None  # the newest replan
-        self.drawn_plan: Plan | None = None  # the replan whose samples are drawn
+        self._run_ids = 0
+        self.seed = 0
+        self.steps = 0
+        self.plan: Plan | None = None  # the newest complete replan, drawn
         self.path: list[np.ndarray] = []
         self.execution_gap_cm: float | None = None
         self.latency_ms: float | None = None
         self.realtime_factor: float | None = None
+        self.occlude_wanted = False
+        self._moved_duck: np.ndarray | None = None
+        self._image: np.ndarray | None = None
+        self._image_source: np.ndarray | None = None
         self._tick_times: list[float] = []
+        self._seq = 0
+        #: The newest published frame (the panel's callbacks read it, never the env).
+        self.frame = Frame(
+            seq=0, world=0, task=task, method=self.options.method, status="idle", message=""
+        )
 
     # ---- lifecycle ----------------------------------------------------------------------
     def start(self, timeout: float = 120.0) -> None:
@@ -190,8 +184,7 @@ class Session:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
-        # A running overlay job draws into the server: let it finish before the server stops.
-        self._overlay_pool.shutdown(wait=True, cancel_futures=True)
+        self.sampler.stop()
 
     def submit(self, fn: Callable, *args) -> Future:
         """Run `fn(*args)` on the simulation thread; the future has its result or error."""
@@ -203,9 +196,10 @@ class Session:
         self._wake.set()
         return future
 
-    def sync(self, timeout: float = 30.0) -> None:
-        """Wait until every command submitted so far has run (for tests)."""
-        self.submit(lambda: None).result(timeout)
+    def sync(self, timeout: float = 30.0) -> Frame:
+        """Wait until every command submitted so far has run and a frame is published after
+        them; returns that frame."""
+        return self.submit(self._publish_now).result(timeout)
 
     # ---- commands (the panel calls these; they run on the simulation thread) -----------
     def request_task(self, task: str) -> Future:
@@ -217,62 +211,43 @@ class Session:
     def request_pause(self, paused: bool) -> Future:
         return self.submit(self._set_paused, paused)
 
-    def request_reset(self) -> Future:
-        return self.submit(self._reset)
+    def request_reset(self, seed: int | None = None) -> Future:
+        """A new episode (the next seed, or `seed`)."""
+        return self.submit(self._reset, True, seed)
 
     def request_occluded(self, occluded: bool) -> Future:
         return self.submit(self._set_occluded, occluded)
 
     def request_duck(self, xyz: np.ndarray, final: bool) -> Future | None:
         """Move the duck. While dragging (final=False) only the latest position is kept, so a
-        fast drag cannot queue up work; the final position is applied and reported."""
-        with self.lock:
-            self._duck_target = np.asarray(xyz, dtype=np.float64)
+        fast drag cannot queue up work; the final position's future says where it went."""
+        xyz = np.asarray(xyz, dtype=np.float64)
+        if xyz.shape != (3,) or not np.all(np.isfinite(xyz)):
+            raise ValueError("The duck's position must be 3 finite numbers.")
+        future: Future | None = Future() if final else None
+        with self._duck_lock:
+            self._duck_target = (xyz, future)
         self._wake.set()
-        return self.submit(self._apply_duck_target) if final else None
+        return future
 
     def set_stream_hz(self, hz: float) -> None:
-        with self.lock:
-            self.rate.set_max(hz)
-            self._dirty = True
+        self.rate.set_max(hz)
+        self._dirty = True
         self._wake.set()
 
-    def set_options(self, **options) -> None:
-        """Set `method`, `num_samples`, `denoising_steps` or `compare` (takes effect at the
-        next replan; the method at the next Run)."""
-        with self.lock:
-            for name, value in options.items():
-                if name not in ("method", "num_samples", "denoising_steps", "compare"):
-                    raise ValueError(f"Unknown session option {name!r}.")
-                setattr(self, name, value)
-
-    def readouts(self) -> Readouts:
-        with self.lock:
-            info = self.info or {}
-            elapsed = self.steps * self.control_dt
-            return Readouts(
-                task=self.task,
-                status=self.status,
-                message=self.message,
-                method=self.run.method if self.run is not None else self.method,
-                hits=int(info["hits"]) if "hits" in info else None,
-                duck_height=float(info["duck_height"]) if "duck_height" in info else None,
-                elapsed=elapsed,
-                execution_gap_cm=self.execution_gap_cm,
-                latency_ms=self.latency_ms,
-                realtime_factor=self.realtime_factor,
-                stream_hz=0.0 if self.rate.paused else self.rate.hz,
-                steps=self.steps,
-                occluded=bool(getattr(self.unwrapped, "occluded", False)),
-            )
-
-    @property
-    def unwrapped(self):
-        return None if self.env is None else self.env.unwrapped
+    def set_options(self, **changes) -> Options:
+        """Replace `method`, `num_samples`, `denoising_steps` or `compare` (checked; takes
+        effect at the next replan, the method at the next Run). Raises ValueError."""
+        unknown = set(changes) - {"method", "num_samples", "denoising_steps", "compare"}
+        if unknown:
+            raise ValueError(f"Unknown session option {sorted(unknown)[0]!r}.")
+        self.options = replace(self.options, **changes)
+        self._dirty = True
+        return self.options
 
     @property
     def control_dt(self) -> float:
-        return float(getattr(self.unwrapped, "control_dt", 0.1))
+        return 0.1 if self.env is None else float(self.env.unwrapped.control_dt)
 
     # ---- the simulation thread ----------------------------------------------------------
     def _loop(self) -> None:
@@ -283,26 +258,26 @@ class Session:
             if now >= next_tick:
                 running = self.status == "running"
                 period = self.control_dt if running else IDLE_DT
-                with self.lock:
-                    self._apply_duck_target()
-                    if running:
-                        self._control_step()
-                        self._measure_realtime(now)
-                    else:
-                        self._tick_times.clear()
-                self._stream()
+                self._apply_duck_target()
+                if running:
+                    self._control_step()
+                    self._measure_realtime(now)
+                else:
+                    self._tick_times.clear()
+                self._take_overlay()
+                frame = self._publish()
+                self._stream(frame)
                 busy = (time.monotonic() - now) / period
-                self.rate.feedback(busy, self._backlog())
+                self.rate.feedback(busy, self._backlog(), self.browsers.slowest(), frame.seq)
                 next_tick += period
                 # Late (a slow replan): start again from now rather than rushing to catch up.
                 next_tick = max(next_tick, time.monotonic() - 0.5 * period)
             self._wake.wait(max(0.0, next_tick - time.monotonic()))
             self._wake.clear()
         # The camera's GL context belongs to this thread: close the world here.
-        with self.lock:
-            if self.env is not None:
-                _close(self.env)
-                self.env = None
+        if self.env is not None:
+            _close(self.env)
+            self.env = None
 
     def _drain_commands(self) -> None:
         while True:
@@ -313,30 +288,28 @@ class Session:
             if not future.set_running_or_notify_cancel():
                 continue
             try:
-                with self.lock:
-                    result = fn(*args)
-                    self._dirty = True
+                result = fn(*args)
+                self._dirty = True
             except BaseException as exc:  # reported to the caller, never kills the thread
                 future.set_exception(exc)
             else:
                 future.set_result(result)
 
-    def _stream(self) -> None:
+    def _stream(self, frame: Frame) -> None:
         if self.view is None:
             return
         now = time.monotonic()
         if not (self.rate.due(now) or (self._dirty and not self.rate.paused)):
             return
         try:
-            with self.lock:
-                self.view.frame(self)
+            self.view.draw(frame)
         except Exception:  # a broken browser connection must not stop the physics
             traceback.print_exc()
         self._dirty = False
         self.rate.sent(now)
 
     def _backlog(self) -> int:
-        """Messages the slowest browser has not yet taken (0 if it cannot be told)."""
+        """Messages the slowest browser has not yet been sent (0 if it cannot be told)."""
         server = getattr(self.view, "server", None)
         try:
             buffer = server._websock_server._broadcast_buffer  # viser internals
@@ -353,52 +326,149 @@ class Session:
             sim = (len(self._tick_times) - 1) * self.control_dt
             self.realtime_factor = sim / wall if wall > 0 else None
 
+    # ---- frames -------------------------------------------------------------------------
+    def _publish_now(self) -> Frame:
+        frame = self._publish()
+        if self.view is not None and not self.rate.paused:
+            self.view.draw(frame)
+        return frame
+
+    def _publish(self) -> Frame:
+        """Build this tick's frame from the loop's state (copies only)."""
+        self._seq += 1
+        env = None if self.env is None else self.env.unwrapped
+        info = self.info or {}
+        xpos = xquat = duck = None
+        if env is not None:
+            xpos, xquat = frozen(env.data.xpos), frozen(env.data.xquat)
+            if catalogue.task(self.task).movable_duck:
+                duck = frozen(env.duck_pos)
+        method = self.run.method if self.run is not None else self.options.method
+        self.frame = Frame(
+            seq=self._seq,
+            world=self.world,
+            task=self.task,
+            method=method,
+            status=self.status,
+            message=self.message,
+            hint=self._hint(),
+            steps=self.steps,
+            elapsed=self.steps * self.control_dt,
+            hits=int(info["hits"]) if "hits" in info else None,
+            duck_height=float(info["duck_height"]) if "duck_height" in info else None,
+            execution_gap_cm=self.execution_gap_cm,
+            latency_ms=self.latency_ms,
+            realtime_factor=self.realtime_factor,
+            stream_hz=0.0 if self.rate.paused else self.rate.hz,
+            browser_hz=self.rate.browser_hz,
+            occluded=bool(env.occluded) if env is not None else False,
+            xpos=xpos,
+            xquat=xquat,
+            duck_pos=duck,
+            target=frozen(info.get("target_pos")),
+            workspace=None if env is None else frozen(env.workspace),
+            image=self._image,
+            path=frozen(np.array(self.path[-300:]).reshape(-1, 3)),
+            plan=self.plan,
+            running=self.status in ("running", "paused"),
+            options=self.options,
+        )
+        return self.frame
+
+    def _hint(self) -> str:
+        """What the page says when the world or the page cannot keep up, and what helps."""
+        lines = []
+        rtf = self.realtime_factor
+        if self.status == "running" and rtf is not None and rtf < SLOW_REALTIME:
+            latency = (
+                "" if self.latency_ms is None else f" (a replan takes {self.latency_ms:.0f} ms)"
+            )
+            lines.append(
+                f"The world runs at {rtf:.2f}x real time: the policy is slower than the "
+                f"robot{latency}. Fewer **Samples**, **Compare** off or fewer **Denoising "
+                "steps** help; so does a quieter machine."
+            )
+        if self.rate.limited_by == "browser" and self.rate.browser_hz is not None:
+            lines.append(
+                f"Your browser draws {self.rate.browser_hz:.1f} frames/s, so the page is sent "
+                f"{self.rate.hz:.1f} frames/s (the world itself is not slowed). A browser with "
+                "GPU rendering, or `diffcontrol demo --stream-hz 2`, helps."
+            )
+        return "\n\n".join(lines)
+
+    def _refresh_image(self) -> None:
+        """The camera frame the policy sees now (re-rendered after a perturbation)."""
+        if self.env is None:
+            self._image = None
+            return
+        image = self.env.unwrapped.observe()["image"]
+        if image is not None:
+            self._image_source = None
+            self._image = frozen(image)
+
+    def _set_image_from(self, obs: dict) -> None:
+        # Between replans the env hands back the same array (the last rendered frame).
+        image = obs.get("image")
+        if image is not None and image is not self._image_source:
+            self._image_source = image
+            self._image = frozen(image)
+
     # ---- what the commands do -----------------------------------------------------------
     def _set_task(self, task: str) -> None:
-        if task not in TASK_LABELS:
-            raise ValueError(f"Unknown task {task!r}; expected one of {', '.join(TASK_LABELS)}.")
+        if task not in TASKS:
+            raise ValueError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
         if self.env is not None:
             _close(self.env)
         self.env = None
         self.task = task
+        self.world += 1
         self.run = None
-        self.last_plan = None
-        self.drawn_plan = None
         self.obs, self.info = None, {}
         available = self.policies.available(task, refresh=True)
-        if available.get(self.method) is not None:
-            self.method = next((m for m, why in available.items() if why is None), "expert")
-        if task != "cosine":
+        if available.get(self.options.method) is not None or task == "cosine":
+            self.options = replace(self.options, method=_first_method(available, task))
+        model = None
+        if catalogue.task(task).simulated:
             try:
                 self.env = self._make_env(task)
+                model = self.env.unwrapped.model
             except Exception as exc:
-                self._fail(f"could not build the {TASK_LABELS[task]} scene: {exc}")
+                self._clear_episode()
+                self.status = f"failed: could not build the {TASKS[task].label} scene: {exc}"
+                self.message = self.status
                 if self.view is not None:
-                    self.view.task_changed(self)
+                    self.view.world_changed(task, None)
                 return
-        self._reset()
+        self._reset(new_seed=False)
         if self.view is not None:
-            self.view.task_changed(self)
+            self.view.world_changed(task, model)
 
-    def _reset(self) -> None:
+    def _clear_episode(self) -> None:
         self.run = None
-        self.last_plan = None
-        self.drawn_plan = None
+        self.plan = None
         self.steps = 0
         self.path = []
         self.execution_gap_cm = None
         self.latency_ms = None
         self.realtime_factor = None
-        self._duck_target = None
         self.status, self.message = "idle", ""
+
+    def _reset(self, new_seed: bool = True, seed: int | None = None) -> None:
+        """A new episode: a new world (new seed), no windows, the camera clear."""
+        self._clear_episode()
+        self._moved_duck = None
+        self.occlude_wanted = False
+        with self._duck_lock:
+            self._duck_target = None
+        if seed is not None:
+            self.seed = int(seed)
+        elif new_seed:
+            self.seed += 1
         if self.env is not None:
-            occluded = bool(getattr(self.unwrapped, "occluded", False))
-            self.obs, self.info = self.env.reset()
-            if occluded and hasattr(self.unwrapped, "set_occluded"):
-                self._set_occluded(True)
-            self.path = [np.asarray(self.info.get("ee_pos", self.obs["ee_pose"][:3]), dtype=float)]
-        if self.view is not None:
-            self.view.plan(self, None)
+            self.obs, self.info = self.env.reset(seed=self.seed)
+            self.env.unwrapped.set_occluded(False)
+            self._refresh_image()
+            self.path = [np.asarray(self.info["ee_pos"], dtype=float)]
 
     def _start_run(self, method: str, instruction: str, embedding: np.ndarray | None) -> None:
         if self.env is None:
@@ -406,18 +476,37 @@ class Session:
         why = self.policies.available(self.task).get(method, "unknown method")
         if why is not None:
             raise RuntimeError(f"{METHOD_LABELS.get(method, method)} is unavailable: {why}.")
-        if self.steps > 0 or self.status not in ("idle",):
-            self._reset()
-        run = _Run(method=method, instruction=instruction, embedding=embedding)
+        executor = None
         if method == "expert":
-            run.expert = self._make_expert(self.env)
+            driver = ExpertDriver(self._make_expert)
         else:
-            run.executor = self.policies.executor(self.task, method)
-            run.executor.reset()
-        self.run = run
-        self.method = method
+            executor = self.policies.executor(self.task, method)
+            driver = PolicyDriver(executor, self._sampler_settings(executor))
+        occlude, moved = self.occlude_wanted, self._moved_duck
+        if self.status != "idle" or self.steps > 0:
+            self._reset()  # a run already went in this world: a new episode
+            occlude, moved = False, None
+        encoder = None if embedding is None else _FixedEmbedding(embedding)
+        episode = Episode(self.env, driver, self.seed, instruction=instruction, encoder=encoder)
+        # What the person set up before pressing Run carries into the episode.
+        if moved is not None:
+            episode.move_duck(moved)
+        if occlude:
+            episode.set_occluded(True)
+        self._clear_episode()
+        self.occlude_wanted = occlude
+        self._moved_duck = moved
+        self.obs, self.info = episode.obs, episode.info
+        self._refresh_image()
+        self.path = [np.asarray(self.info["ee_pos"], dtype=float)]
+        self._run_ids += 1
+        self.run = _Run(id=self._run_ids, method=method, episode=episode, executor=executor)
         self.status = "running"
-        self.message = f"{METHOD_LABELS.get(method, method)} is running."
+        self.message = f"{METHOD_LABELS[method]} is running."
+
+    def _sampler_settings(self, executor) -> SamplerSettings:
+        steps = clamp_denoising(executor.policy, self.options.denoising_steps)
+        return SamplerSettings(denoising_steps=steps, num_samples=1)
 
     def _set_paused(self, paused: bool) -> None:
         if paused and self.status == "running":
@@ -425,171 +514,131 @@ class Session:
             self.message = "Paused: the world is frozen until Resume."
         elif not paused and self.status == "paused":
             self.status = "running"
-            self.message = f"{METHOD_LABELS.get(self.run.method, self.run.method)} is running."
+            self.message = f"{METHOD_LABELS[self.run.method]} is running."
 
     def _set_occluded(self, occluded: bool) -> None:
-        env = self.unwrapped
-        if env is None or not hasattr(env, "set_occluded"):
+        if self.env is None:
             raise RuntimeError("This task has no camera to occlude.")
-        env.set_occluded(bool(occluded))
-        self.obs = _refresh_obs(self.env, self.obs)
+        self.occlude_wanted = bool(occluded)
+        if self.run is not None and self.status in ("running", "paused"):
+            self.run.episode.set_occluded(bool(occluded))
+        else:
+            self.env.unwrapped.set_occluded(bool(occluded))
+        self._refresh_image()
 
-    def _apply_duck_target(self) -> tuple[np.ndarray, bool] | None:
-        target, self._duck_target = self._duck_target, None
-        if target is None or self.env is None or not hasattr(self.unwrapped, "move_duck"):
-            return None
-        placed, clamped = self.unwrapped.move_duck(target)
-        self.obs = _refresh_obs(self.env, self.obs)
-        if clamped:
-            self.message = "The duck was dropped outside the tank; it was put back inside."
-        self._dirty = True
-        return np.asarray(placed), bool(clamped)
-
-    def _fail(self, why: str) -> None:
-        self.status = f"failed: {why}"
-        self.message = why
+    def _apply_duck_target(self) -> None:
+        with self._duck_lock:
+            target, self._duck_target = self._duck_target, None
+        if target is None:
+            return
+        xyz, future = target
+        try:
+            if self.env is None or not catalogue.task(self.task).movable_duck:
+                raise RuntimeError(f"The {TASKS[self.task].label} has no duck to move.")
+            if self.run is not None and self.status in ("running", "paused"):
+                placed, clamped = self.run.episode.move_duck(xyz)
+            else:
+                placed, clamped = self.env.unwrapped.move_duck(xyz)
+                self._moved_duck = np.asarray(placed)
+            self._refresh_image()
+            if clamped:
+                self.message = "The duck was dropped outside the tank; it was put back inside."
+            self._dirty = True
+        except Exception as exc:
+            if future is not None:
+                future.set_exception(exc)
+            return
+        if future is not None:
+            future.set_result((np.asarray(placed), bool(clamped)))
 
     def _control_step(self) -> None:
         run = self.run
+        info_before = self.info
         try:
-            if run.expert is not None:
-                action = run.expert(self.obs, self.info)
-            else:
-                if not run.pending:
-                    self._replan(run)
-                action = run.pending.pop(0)
-            self.obs, _, terminated, truncated, self.info = self.env.step(
-                np.asarray(action, dtype=np.float64)
-            )
+            event = run.episode.step()
         except Exception as exc:
             traceback.print_exc()
             self.status = f"error: {type(exc).__name__}: {exc}"
             self.message = self.status
             return
-        self.steps += 1
-        if "ee_pos" in self.info:
-            self.path.append(np.asarray(self.info["ee_pos"], dtype=float))
-            del self.path[:-600]
-        if self.info.get("success"):
+        self.obs, self.info = event.obs, event.info
+        self._set_image_from(event.obs)
+        self.steps = event.step
+        self.path.append(np.asarray(event.info["ee_pos"], dtype=float))
+        del self.path[:-PATH_POINTS]
+        if event.replanned and event.plan is not None and event.plan.window is not None:
+            self._replanned(run, event.plan, info_before)
+        if event.execution_gap_cm is not None:
+            self.execution_gap_cm = float(event.execution_gap_cm)
+        if event.info.get("success"):
             self.status = "success"
             self.message = f"Success after {self.steps * self.control_dt:.1f} s."
-        elif terminated or truncated:
-            why = self.info.get("failure") or ("time limit" if truncated else "episode ended")
-            self._fail(why)
+        elif event.done:
+            truncated = event.info.get("failure") == "time limit"
+            why = failure_reason(self.task, event.info, truncated)
+            self.status = f"failed: {why}"
+            self.message = f"Failed: {why}."
 
-    def _replan(self, run: _Run) -> None:
-        """Plan the next window (blocking: its actions run next) and start the overlay job.
-
-        Only the executed window is sampled here; the other N - 1 windows and the Compare
-        policy's N are sampled on the overlay thread from the same observation, so drawing
-        more samples never slows the control loop."""
-        executor = run.executor
-        executor.denoising_steps = self.steps_for(executor)
-        obs = self._policy_obs(self.obs, run.embedding)
-        prev = None if executor.prev_window is None else np.array(executor.prev_window)
-        actions = executor.act(obs, num_samples=1)
-        run.pending = [np.asarray(a) for a in actions]
-        self.latency_ms = float(executor.last_latency_ms)
-        window = np.array(executor.last_window)
-        h = executor.execution_horizon
-        if prev is not None and prev.shape[0] > h:
-            # Where the new window starts vs. where the previous one said to be now.
-            self.execution_gap_cm = float(np.linalg.norm(window[0, :3] - prev[h, :3]) * 100.0)
-        plan = Plan(method=run.method, samples=window[None], prev_window=prev, step=self.steps)
-        self.last_plan = plan
-        n = max(1, int(self.num_samples))
-        other = compare_partner(run.method) if self.compare else None
+    def _replanned(self, run: _Run, plan, info_before: dict) -> None:
+        """A new window: show it at once if nothing else is asked, else have the sampler
+        draw the rest (N - 1 more, Compare's N) and show the complete set when it is ready."""
+        self.latency_ms = float(plan.latency_ms)
+        target = info_before.get("target_pos")
+        drawn = Plan(
+            method=run.method,
+            samples=frozen(np.asarray(plan.window)[None]),
+            prev_window=frozen(plan.prev_window),
+            step=plan.step,
+            target=frozen(target),
+            complete=False,
+        )
+        options = self.options
+        # The next replan samples with the panel's newest settings.
+        run.episode.driver.sampler = self._sampler_settings(run.executor)
+        other = compare_partner(run.method) if options.compare else None
         if other is not None and self.policies.available(self.task).get(other) is not None:
             other = None
-        if n == 1 and other is None:
-            self.drawn_plan = plan
-            if self.view is not None:
-                self.view.plan(self, plan)
-            return
-        # The full set replaces what is drawn when the overlay thread has it.
-        with self._overlay_lock:
-            self._overlay_request = (run, plan, obs, prev, n, other)
-            if self._overlay_busy:
-                return
-            self._overlay_busy = True
-        self._overlay_pool.submit(self._overlay_worker)
-
-    def _overlay_worker(self) -> None:
-        """On the overlay thread: serve the newest request until none is left. When sampling
-        is slower than replanning, replans in between are skipped, never queued up."""
-        while True:
-            with self._overlay_lock:
-                request, self._overlay_request = self._overlay_request, None
-                if request is None:
-                    self._overlay_busy = False
-                    return
-            try:
-                self._sample_overlay(*request)
-            except Exception:
-                traceback.print_exc()
-
-    def _sample_overlay(
-        self, run: _Run, plan: Plan, obs: dict, prev, n: int, other: str | None
-    ) -> None:
-        """The rest of the running policy's samples and Compare's, from the replan's
-        observation and previous window; then the plan is drawn (all of it from that replan)."""
-        more = None
-        if n > 1:
-            more = self._overlay_executor(run.method, run.executor).sample(
-                obs, n - 1, prev_window=prev
-            )
         compare = None
         if other is not None:
             try:
-                source = self.policies.executor(self.task, other)
-                compare = self._overlay_executor(other, source).sample(obs, n, prev_window=prev)
+                compare = self.policies.executor(self.task, other)
             except Exception as exc:
                 self.message = f"Compare: {METHOD_LABELS[other]} failed ({exc})."
-        with self.lock:
-            if self.run is not run:
-                return  # reset or another run since: nothing of this belongs on screen
-            if more is not None:
-                plan.samples = np.concatenate([plan.samples, more], axis=0)
-            if compare is not None:
-                plan.compare_method, plan.compare_samples = other, compare
-            self.drawn_plan = plan
-            if self.view is not None:
-                self.view.plan(self, plan)
-
-    def _overlay_executor(self, method: str, source):
-        """A second executor around the same policy weights, for the overlay thread: its own
-        random generator and no state, so it never disturbs the executor that drives the arm.
-        `sample(obs, N, prev_window=None)` on it means "no history", as at an episode start."""
-        from policy.runner import WindowExecutor
-
-        key = (self.task, method, id(source.policy))
-        executor = self._overlay_executors.get(key)
-        if executor is None:
-            executor = WindowExecutor(source.policy, device=source.device)
-            self._overlay_executors[key] = executor
-        executor.denoising_steps = self.steps_for(source)
-        return executor
-
-    def steps_for(self, executor) -> int | None:
-        """The `Denoising steps` setting, within what the executor's policy was trained with
-        (None: the policy's own default)."""
-        if self.denoising_steps is None:
-            return None
-        options = getattr(executor.policy, "options", None)
-        most = getattr(options, "num_train_timesteps", None)
-        return (
-            int(self.denoising_steps) if most is None else min(int(self.denoising_steps), int(most))
+                other = None
+        if options.num_samples <= 1 and other is None:
+            self.plan = replace(drawn, complete=True)
+            return
+        self.sampler.request(
+            OverlayRequest(
+                run_id=run.id,
+                plan=drawn,
+                observation=plan.observation,
+                more=options.num_samples - 1,
+                policy=run.executor,
+                compare_method=other,
+                compare=compare,
+                denoising_steps=options.denoising_steps,
+            )
         )
 
+    def _take_overlay(self) -> None:
+        result = self.sampler.take()
+        if result is not None:
+            run_id, plan = result
+            if self.run is not None and self.run.id == run_id:
+                self.plan = plan
+        error = self.sampler.take_error()
+        if error is not None:
+            self.message = error
 
-def _refresh_obs(env, obs):
-    """The observation after a perturbation, without stepping (re-renders the camera)."""
-    unwrapped = env.unwrapped
-    for name in ("observe", "get_obs", "_observation"):
-        fn = getattr(unwrapped, name, None)
-        if callable(fn):
-            return fn()
-    return obs
+
+def _first_method(available: dict[str, str | None], task: str) -> str:
+    """The method the page opens with: Diff-Control if it can run, else the first that can
+    (the expert on the robot tasks)."""
+    for method in ("diff_control", "diffusion_policy", *METHOD_LABELS):
+        if available.get(method) is None and (method != "expert" or task != "cosine"):
+            return method
+    return "diff_control" if task == "cosine" else "expert"
 
 
 def _close(env) -> None:

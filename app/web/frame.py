@@ -1,0 +1,120 @@
+"""What one tick of the simulation publishes: an immutable frame the view only draws.
+
+The simulation thread builds a `Frame` from the state it owns (copies, read-only arrays) and
+hands it to the view; nothing on the drawing side reads the environment or the session back.
+A `Plan` is what the policies sampled at one replan, for the overlays and the live plot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+
+def frozen(array: np.ndarray | None, dtype=None) -> np.ndarray | None:
+    """A read-only copy of `array` (None stays None)."""
+    if array is None:
+        return None
+    out = np.array(array, dtype=dtype, copy=True)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the policies sampled at one replanning step.
+
+    Attributes:
+        method: the running policy.
+        samples: (N, W, A) its sampled windows; samples[0] is the one executed.
+        compare_method: the other policy, if `Compare` is on and it is available.
+        compare_samples: (N, W, A) that policy's windows from the same observation.
+        prev_window: (W, A) the window generated h steps earlier, Diff-Control's condition.
+        step: control step of the episode at which it was made.
+        target: (3,) the task's target at that step (the drum head, the duck), or None.
+        complete: False while the extra samples are still being drawn on the sampler thread.
+    """
+
+    method: str
+    samples: np.ndarray
+    compare_method: str | None = None
+    compare_samples: np.ndarray | None = None
+    prev_window: np.ndarray | None = None
+    step: int = 0
+    target: np.ndarray | None = None
+    complete: bool = True
+
+    def with_samples(
+        self, more: np.ndarray | None, compare_method: str | None, compare: np.ndarray | None
+    ) -> Plan:
+        """This plan with the sampler thread's extra samples (and Compare's) added."""
+        samples = self.samples if more is None else np.concatenate([self.samples, more], axis=0)
+        return replace(
+            self,
+            samples=frozen(samples),
+            compare_method=compare_method if compare is not None else None,
+            compare_samples=frozen(compare),
+            complete=True,
+        )
+
+
+@dataclass(frozen=True)
+class Frame:
+    """Everything the page shows at one tick.
+
+    Attributes:
+        seq: increases by one per published frame.
+        world: increases when the scene is rebuilt (a task change): the view redraws the world.
+        task, method: the task and the policy that runs (or will run at the next Run).
+        status: idle, running, paused, success, failed: <why>, error: <what>.
+        message: one line for the panel.
+        hint: what the page says when the world or the browser cannot keep up (markdown).
+        steps, elapsed: control steps and simulated seconds of the episode.
+        hits, duck_height: the task's progress (None where it does not apply).
+        execution_gap_cm: the last replan's gap (the paper's: the last executed action of the
+            previous window against the first action of the new one), cm.
+        latency_ms: the last replan's sampling time of the executed window.
+        realtime_factor: simulated over wall-clock time over the last two seconds of a run.
+        stream_hz: frames per second sent to the browsers now (0: paused).
+        browser_hz: the slowest connected browser's measured drawing rate (None: unknown).
+        occluded: whether the occluder blocks the robot camera.
+        xpos, xquat: (nbody, 3), (nbody, 4) body poses of the world.
+        duck_pos: (3,) the duck's position, or None.
+        target: (3,) the task's target now (the drum head's centre, the duck), or None.
+        workspace: (2, 3) the arm's reachable box (low, high), or None.
+        image: (H, W, 3) uint8, the policy camera's frame.
+        path: (T, 3) executed tool path of the episode.
+        plan: the newest complete replan (kept after the run ends, until the next Run).
+        running: whether a run is going or paused (Pause is live then).
+        options: the panel's `Options` when the frame was made.
+    """
+
+    seq: int
+    world: int
+    task: str
+    method: str
+    status: str
+    message: str
+    hint: str = ""
+    steps: int = 0
+    elapsed: float = 0.0
+    hits: int | None = None
+    duck_height: float | None = None
+    execution_gap_cm: float | None = None
+    latency_ms: float | None = None
+    realtime_factor: float | None = None
+    stream_hz: float = 0.0
+    browser_hz: float | None = None
+    occluded: bool = False
+    xpos: np.ndarray | None = None
+    xquat: np.ndarray | None = None
+    duck_pos: np.ndarray | None = None
+    target: np.ndarray | None = None
+    workspace: np.ndarray | None = None
+    image: np.ndarray | None = None
+    path: np.ndarray | None = None
+    plan: Plan | None = None
+    running: bool = False
+    options: Any = None
