@@ -74,6 +74,38 @@ def policy_rows(device: str, repeats: int, quick: bool) -> list[dict]:
                             "repeats": n,
                         }
                     )
+        rows += _bid_rows(base, base_cfg, device, repeats)
+    return rows
+
+
+def _bid_rows(base, base_cfg, device: str, repeats: int) -> list[dict]:
+    """BID's latency per window (DDIM-10): N candidates in one batched call, with and
+    without the weak model's N samples for forward contrast."""
+    import torch
+
+    from policy.bid import BidOptions, BidPolicy
+    from policy.registry import build_policy
+
+    obs = _obs(base_cfg, device)
+    prev = torch.zeros(1, base_cfg.window, base_cfg.action_dim, device=device)
+    rows = []
+    for weak in (None, build_policy(base_cfg)):
+        options = BidOptions(forward_contrast=weak is not None)
+        policy = BidPolicy(base, weak, options).to(device).eval()
+        call = partial(policy.sample, obs, prev_action=prev, sampler="ddim", steps=10)
+        rows.append(
+            {
+                "method": "bid",
+                "size": base_cfg.task,
+                "sampler": "ddim",
+                "steps": 10,
+                "batch": 1,
+                "candidates": options.candidates,
+                "weak_model": weak is not None,
+                "ms_median": _median_ms(call, repeats, device),
+                "repeats": repeats,
+            }
+        )
     return rows
 
 
@@ -183,8 +215,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.json:
         print(f"{'method':>18} {'size':>7} {'sampler':>7} {'steps':>5} {'batch':>5} {'ms':>9}")
         for r in rows:
+            name = r["method"] + (" +weak" if r.get("weak_model") else "")
             print(
-                f"{r['method']:>18} {r['size']:>7} {r['sampler']:>7} {r['steps']:>5} {r['batch']:>5} {r['ms_median']:>9.2f}"
+                f"{name:>18} {r['size']:>7} {r['sampler']:>7} {r['steps']:>5} {r['batch']:>5} {r['ms_median']:>9.2f}"
             )
         print(f"Diff-Control / Diffusion Policy (DDIM-10, batch 1): {ratio}")
         for r in sim_rows:
