@@ -11,16 +11,38 @@ from __future__ import annotations
 import time
 
 
+class _Wiggle:
+    """A driver that keeps the arm and the IK busy: x swings +-3 cm around the start pose."""
+
+    name = "wiggle"
+    reads_image = True
+    reads_language = False
+
+    def reset(self, env, seed: int) -> None:
+        self.hold = None
+
+    def plan(self, env_obs, info, lang, step):
+        from app.episode import Plan
+
+        if self.hold is None:
+            self.hold = env_obs["ee_pose"].copy()
+        target = self.hold.copy()
+        if step > 0:  # step 0 is the warm-up
+            target[0] += 0.03 * (((step - 1) % 10) - 5) / 5
+        return Plan(actions=target[None], step=step)
+
+
 def _steps_per_second(env, steps: int) -> float:
-    obs, _ = env.reset(seed=0)
-    hold = obs["ee_pose"].copy()
-    env.step(hold)  # warm-up (the first render creates the GL context)
+    from app.episode import Episode
+
+    episode = Episode(env, _Wiggle(), seed=0, render_every_step=True)
+    episode.step()  # warm-up (the first render creates the GL context)
     start = time.perf_counter()
-    for k in range(steps):
-        target = hold.copy()
-        target[0] += 0.03 * ((k % 10) - 5) / 5  # keep the arm and the IK busy
-        env.step(target)
-    return steps / (time.perf_counter() - start)
+    done = 0
+    while done < steps and not episode.done:
+        episode.step()
+        done += 1
+    return done / (time.perf_counter() - start)
 
 
 def simulation_rows(quick: bool = False) -> list[dict]:
@@ -29,12 +51,13 @@ def simulation_rows(quick: bool = False) -> list[dict]:
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     import scenes
+    from app.catalogue import task_names
     from scenes.dataset import record_episode
 
     steps = 20 if quick else 100
     demos = 1 if quick else 3
     rows: list[dict] = []
-    for task in ("duck", "drum"):
+    for task in task_names(simulated=True):
         dt = scenes.task_config(task).control_dt
         env = scenes.make(task, camera=False)
         rate = _steps_per_second(env, steps)

@@ -92,6 +92,8 @@ _METHODS = (
         "blue",
         {"duck": 0.84, "drum": 0.72, "duck_occluded": 0.80},
     ),
+    # Not in the paper (Liu et al., ICLR 2025): a training-free decoder of Diffusion Policy.
+    MethodInfo("bid", "BID", (200, 0, 160), "magenta"),
 )
 #: name -> MethodInfo, in Table II's order.
 METHODS: dict[str, MethodInfo] = {m.name: m for m in _METHODS}
@@ -201,6 +203,8 @@ class TaskInfo:
             has neither; its evaluation samples windows at test states).
         movable_duck: `MoveDuck` / `--move-duck` apply.
         in_table: it is a column of Table II (`diffcontrol reproduce`).
+        experiments: what `diffcontrol reproduce` runs on it: "eval" (Table II), "occlusion"
+            (`--occlude`), "move_duck" (`--move-duck`), "sampling" (the drum's Fig. 8).
         evaluate: `evaluate(task_info, executor, EvalRequest) -> metrics dict`.
         check_request: raises `ValueError` with a sentence if the request does not apply.
     """
@@ -213,6 +217,7 @@ class TaskInfo:
     in_table: bool
     evaluate: Callable[[TaskInfo, Any, EvalRequest], dict]
     check_request: Callable[[TaskInfo, EvalRequest], None]
+    experiments: tuple[str, ...] = ()
     protocol: EvalProtocol = PROTOCOL
 
     @property
@@ -276,10 +281,37 @@ def _evaluate_cosine(info: TaskInfo, executor, req: EvalRequest) -> dict:
 
 
 _TASKS = (
-    TaskInfo("duck", "Duck scoop", "#e0a100", True, True, True, _evaluate_robot, _check_robot),
-    TaskInfo("drum", "Drum beats", "#4c72b0", True, False, True, _evaluate_robot, _check_robot),
     TaskInfo(
-        "cosine", "Cosine toy", "#888888", False, False, False, _evaluate_cosine, _check_cosine
+        name="duck",
+        label="Duck scoop",
+        colour="#e0a100",
+        simulated=True,
+        movable_duck=True,
+        in_table=True,
+        evaluate=_evaluate_robot,
+        check_request=_check_robot,
+        experiments=("eval", "occlusion", "move_duck"),
+    ),
+    TaskInfo(
+        name="drum",
+        label="Drum beats",
+        colour="#4c72b0",
+        simulated=True,
+        movable_duck=False,
+        in_table=True,
+        evaluate=_evaluate_robot,
+        check_request=_check_robot,
+        experiments=("eval", "sampling"),
+    ),
+    TaskInfo(
+        name="cosine",
+        label="Cosine toy",
+        colour="#888888",
+        simulated=False,
+        movable_duck=False,
+        in_table=False,
+        evaluate=_evaluate_cosine,
+        check_request=_check_cosine,
     ),
 )
 #: name -> TaskInfo

@@ -20,6 +20,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("app.train", "train a policy on a task's dataset (resumable)"),
     "eval": ("app.evaluate", "evaluate a trained policy; --json prints one JSON object last"),
     "bench": ("app.bench", "measure policy latency and simulation speed on this machine"),
+    "reproduce": (
+        "app.reproduce",
+        "regenerate Table II, the perturbation experiments and the figures (docs/results)",
+    ),
+    "cosine-report": (
+        "app.cosine_report",
+        "the toy cosine experiment: table, results.json and figure (docs/cosine)",
+    ),
 }
 
 
@@ -53,13 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            p.set_defaults(_missing=module_name)
-            continue
+        module = importlib.import_module(module_name)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
@@ -74,13 +76,9 @@ def _is_user_error(exc: BaseException) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
-    if getattr(args, "_missing", None):
-        print(
-            f"diffcontrol {args.command}: not built yet ({args._missing} is missing)",
-            file=sys.stderr,
-        )
-        return 2
+    args.argv = argv[1:]  # the subcommand's own arguments, for the results files it writes
     if threading.current_thread() is threading.main_thread():
         # Explicitly: a command started in the background by a non-interactive shell
         # inherits SIGINT ignored, and Python then leaves it ignored (kill -INT did nothing).

@@ -226,6 +226,11 @@ class ExpertDriver:
         self._expert = None
         self._env = None
 
+    @property
+    def expert(self):
+        """The expert of the current env (its `phase` says what it is doing)."""
+        return self._expert
+
     def reset(self, env, seed: int) -> None:
         if self._expert is None or self._env is not env:
             if self._make_expert is None:

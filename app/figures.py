@@ -1,12 +1,15 @@
-"""The evaluation's figures, drawn with matplotlib (Agg, no display) from the results dicts
-that `app.reproduce` writes to results.json.
+"""Every figure the app writes, drawn with matplotlib (Agg, no display) from results dicts
+(`diffcontrol reproduce`'s results.json, `diffcontrol cosine-report`'s). Method names and
+colours come from `app.catalogue`.
 
 - `execution_gap_figure`: the paper's smoothness measure per method and task, mean +- se (cm).
 - `sampling_figure`: the drum's hover pose (the paper's Fig. 8): sampled windows' z over the
   window's steps, one panel per method and moment.
-- `occlusion_figure`: duck success with the camera blocked mid-episode (Fig. 7 right), beside
-  the unoccluded success and the paper's occluded numbers.
+- `perturbation_figure`: duck success with the camera blocked (Fig. 7 right) or the duck
+  moved mid-episode, beside the unperturbed success and the paper's number.
 - `success_figure`: Table II's success rates beside the paper's.
+- `cosine_figure`: the toy (the paper's Fig. 2): windows sampled at one state, and closed-loop
+  rollouts.
 """
 
 from __future__ import annotations
@@ -21,10 +24,14 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 import numpy as np  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-# One colour per task and a fixed method order, shared by every figure.
-TASK_COLOURS = {"duck": "#e0a100", "drum": "#4c72b0"}
+from app import catalogue  # noqa: E402
+
 OURS_COLOUR = "#4c72b0"
 PAPER_COLOUR = "#999999"
+
+
+def _label(name: str) -> str:
+    return catalogue.method(name).label
 
 
 def _save(fig, path: str | Path) -> Path:
@@ -45,7 +52,6 @@ def _bar_positions(n_groups: int, n_bars: int, width: float = 0.8):
 def execution_gap_figure(
     gaps: Mapping[str, Mapping[str, tuple[float, float]]],
     methods: Sequence[str],
-    names: Mapping[str, str],
     path: str | Path,
 ) -> Path:
     """Grouped bars: for each method (x) and task (bar), the mean execution gap with its
@@ -54,7 +60,6 @@ def execution_gap_figure(
     Args:
         gaps: task -> method -> (mean_cm, se_cm); a missing method draws no bar.
         methods: the x-axis order.
-        names: method -> display name.
     """
     tasks = list(gaps)
     fig, ax = plt.subplots(figsize=(1.6 * max(len(methods), 2) + 1.5, 3.6))
@@ -65,12 +70,12 @@ def execution_gap_figure(
                 ax.text(xs[i][j], 0, "not\ntrained", ha="center", fontsize=6.5, color="grey")
                 continue
             mean, se = gaps[task][method]
-            ax.bar(xs[i][j], mean, w, yerr=se, capsize=3, color=TASK_COLOURS.get(task))
-    ax.set_xticks(np.arange(len(methods)), [names.get(m, m) for m in methods])
+            ax.bar(xs[i][j], mean, w, yerr=se, capsize=3, color=catalogue.task(task).colour)
+    ax.set_xticks(np.arange(len(methods)), [_label(m) for m in methods])
     ax.set_ylabel("execution gap (cm), mean ± se")
     ax.set_title("Gap between the tail of one executed window and the head of the next")
     ax.legend(
-        handles=[Patch(color=TASK_COLOURS.get(t), label=t) for t in tasks],
+        handles=[Patch(color=catalogue.task(t).colour, label=t) for t in tasks],
         title="task",
         frameon=False,
     )
@@ -82,7 +87,6 @@ def execution_gap_figure(
 def sampling_figure(
     sampling: Mapping[str, Mapping[str, Mapping]],
     methods: Sequence[str],
-    names: Mapping[str, str],
     path: str | Path,
 ) -> Path:
     """The drum at its hover pose (Fig. 8): sampled windows' commanded z over the window.
@@ -117,7 +121,7 @@ def sampling_figure(
                 transform=ax.transAxes, fontsize=7.5,
             )  # fmt: skip
             if r == 0:
-                ax.set_title(names.get(method, method))
+                ax.set_title(_label(method))
             if c == 0:
                 ax.set_ylabel(f"{data['label']}\nz above head (cm)", fontsize=8.5)
             if r == rows - 1:
@@ -134,44 +138,43 @@ def sampling_figure(
     return _save(fig, path)
 
 
-def occlusion_figure(
-    occluded: Mapping[str, float],
-    unoccluded: Mapping[str, float],
-    paper_occluded: Mapping[str, float],
+def perturbation_figure(
+    perturbed: Mapping[str, float],
+    unperturbed: Mapping[str, float],
+    paper_perturbed: Mapping[str, float],
     methods: Sequence[str],
-    names: Mapping[str, str],
     trials: Mapping[str, int],
+    title: str,
     path: str | Path,
 ) -> Path:
-    """Duck success rates with the camera blocked mid-episode: ours occluded, ours without
-    occlusion (lighter) and the paper's occluded number (grey), per method (fractions 0..1)."""
+    """Duck success rates under a perturbation (the camera blocked, the duck moved): ours
+    perturbed, ours without it (lighter) and the paper's number (grey, where it has one), per
+    method (fractions 0..1). `title` ends "Duck scooping ..."."""
     fig, ax = plt.subplots(figsize=(1.6 * max(len(methods), 2) + 1.5, 3.6))
     xs, w = _bar_positions(len(methods), 3)
     for j, method in enumerate(methods):
-        if method in occluded:
-            ax.bar(xs[0][j], 100 * occluded[method], w, color=OURS_COLOUR)
-            ax.text(xs[0][j], 100 * occluded[method] + 1, f"{100 * occluded[method]:.0f}",
+        if method in perturbed:
+            ax.bar(xs[0][j], 100 * perturbed[method], w, color=OURS_COLOUR)
+            ax.text(xs[0][j], 100 * perturbed[method] + 1, f"{100 * perturbed[method]:.0f}",
                     ha="center", fontsize=7)  # fmt: skip
         else:
             ax.text(xs[0][j], 1, "not\ntrained", ha="center", fontsize=6.5, color="grey")
-        if method in unoccluded:
-            ax.bar(xs[1][j], 100 * unoccluded[method], w, color=OURS_COLOUR, alpha=0.35)
-        ax.bar(xs[2][j], 100 * paper_occluded[method], w, color=PAPER_COLOUR)
+        if method in unperturbed:
+            ax.bar(xs[1][j], 100 * unperturbed[method], w, color=OURS_COLOUR, alpha=0.35)
+        if method in paper_perturbed:
+            ax.bar(xs[2][j], 100 * paper_perturbed[method], w, color=PAPER_COLOUR)
     n = max(trials.values()) if trials else 0
-    ax.legend(
-        handles=[
-            Patch(color=OURS_COLOUR, label=f"ours, occluded ({n} trials)"),
-            Patch(color=OURS_COLOUR, alpha=0.35, label="ours, not occluded"),
-            Patch(color=PAPER_COLOUR, label="paper, occluded"),
-        ],
-        frameon=False,
-        fontsize=8,
-        loc="upper left",
-    )
-    ax.set_xticks(np.arange(len(methods)), [names.get(m, m) for m in methods])
+    handles = [
+        Patch(color=OURS_COLOUR, label=f"ours, perturbed ({n} trials)"),
+        Patch(color=OURS_COLOUR, alpha=0.35, label="ours, not perturbed"),
+    ]
+    if paper_perturbed:
+        handles.append(Patch(color=PAPER_COLOUR, label="paper, perturbed"))
+    ax.legend(handles=handles, frameon=False, fontsize=8, loc="upper left")
+    ax.set_xticks(np.arange(len(methods)), [_label(m) for m in methods])
     ax.set_ylim(0, 110)
     ax.set_ylabel("duck success (%)")
-    ax.set_title("Duck scooping with the camera blocked mid-episode")
+    ax.set_title(f"Duck scooping {title}")
     ax.grid(axis="y", alpha=0.3)
     ax.set_axisbelow(True)
     return _save(fig, path)
@@ -181,14 +184,13 @@ def success_figure(
     success: Mapping[str, Mapping[str, float]],
     paper: Mapping[str, Mapping[str, float]],
     methods: Sequence[str],
-    names: Mapping[str, str],
     path: str | Path,
 ) -> Path:
     """Table II's success rates: one panel per task, ours beside the paper's (fractions).
 
     Args:
         success: task -> method -> our success rate (missing: not trained).
-        paper: method -> task -> the paper's success rate.
+        paper: method -> task -> the paper's success rate (missing: the paper has none).
     """
     tasks = list(success)
     fig, axes = plt.subplots(
@@ -199,15 +201,59 @@ def success_figure(
         for j, method in enumerate(methods):
             if method in success[task]:
                 value = 100 * success[task][method]
-                ax.bar(xs[0][j], value, w, color=TASK_COLOURS.get(task, OURS_COLOUR))
+                ax.bar(xs[0][j], value, w, color=catalogue.task(task).colour)
                 ax.text(xs[0][j], value + 1, f"{value:.0f}", ha="center", fontsize=7)
             else:
                 ax.text(xs[0][j], 1, "not\ntrained", ha="center", fontsize=6.5, color="grey")
-            ax.bar(xs[1][j], 100 * paper[method][task], w, color=PAPER_COLOUR)
-        ax.set_xticks(np.arange(len(methods)), [names.get(m, m) for m in methods], fontsize=7.5)
+            if task in paper.get(method, {}):
+                ax.bar(xs[1][j], 100 * paper[method][task], w, color=PAPER_COLOUR)
+        ax.set_xticks(np.arange(len(methods)), [_label(m) for m in methods], fontsize=7.5)
         ax.set_title(f"{task}: ours (colour) vs paper (grey)")
         ax.set_ylim(0, 110)
         ax.grid(axis="y", alpha=0.3)
         ax.set_axisbelow(True)
     axes[0][0].set_ylabel("success (%)")
+    return _save(fig, path)
+
+
+def cosine_figure(data: Mapping, path: str | Path) -> Path:
+    """The cosine toy (Fig. 2): per method, the windows sampled at one state (with the
+    previous window that conditions a method with history), and closed-loop rollouts.
+
+    Args:
+        data: {"curve": {"steps", "y"} the true curve around the state, "state": y_t,
+            "horizon": h, "history": (W,) the previous window, "methods": method ->
+            {"windows": (N, W), "uses_history": bool, "rollout": (T,)},
+            "rollout_truth": (T,)}.
+    """
+    methods = list(data["methods"])
+    fig, axes = plt.subplots(1, len(methods) + 1, figsize=(5 * (len(methods) + 1), 3.8))
+    steps = np.asarray(data["curve"]["steps"])
+    history = np.asarray(data["history"])
+    h = data["horizon"]
+    for ax, name in zip(axes, methods, strict=False):
+        m = data["methods"][name]
+        colour = catalogue.method(name).hex_colour
+        ax.plot(steps, data["curve"]["y"], color="0.6", lw=6, alpha=0.35, label="true curve")
+        if m["uses_history"]:
+            ax.plot(np.arange(len(history)) - h + 1, history, color="k", lw=1.5, ls="--",
+                    label="previous window (its condition)")  # fmt: skip
+        windows = np.asarray(m["windows"])
+        for i, w in enumerate(windows):
+            ax.plot(np.arange(1, len(w) + 1), w, color=colour, lw=1, alpha=0.7,
+                    label=f"{len(windows)} sampled windows" if i == 0 else None)  # fmt: skip
+        ax.plot([0], [data["state"]], "ko", ms=7, label="observation y_t")
+        ax.set_xlabel("step relative to the observation")
+        ax.set_ylabel("y")
+        ax.set_title(f"{_label(name)}: windows from one observation")
+        ax.legend(fontsize=7, loc="lower left")
+    ax = axes[-1]
+    for name in methods:
+        ax.plot(data["methods"][name]["rollout"], color=catalogue.method(name).hex_colour,
+                lw=1.5, label=_label(name))  # fmt: skip
+    ax.plot(data["rollout_truth"], color="0.6", lw=5, alpha=0.35, label="true curve")
+    ax.set_xlabel("step")
+    ax.set_title("Closed-loop rollouts (3 periods)")
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
     return _save(fig, path)

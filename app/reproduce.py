@@ -1,25 +1,30 @@
 """Regenerate the paper's evaluation from the shipped checkpoints, in one command.
 
-    python -m app.reproduce [--trials 25] [--occlusion-trials 10] [--methods ...]
-                            [--tasks ...] [--out docs/results] [--quick] [--fresh]
+    diffcontrol reproduce [--trials 25] [--occlusion-trials 25] [--move-trials 25]
+                          [--methods ...] [--tasks ...] [--out docs/results] [--quick] [--fresh]
 
-For every (task, method) with a checkpoint under assets/checkpoints/<task>/<method>/ (or
-$DIFFCONTROL_ASSETS) it runs `app.rollout.evaluate_task`, the same closed loop and seeds as
-`diffcontrol eval` (episode seeds 10_000 + seed + i); then the duck with the camera blocked from
-`OCCLUDE_FROM_STEP` on (`--occlusion-trials` per method); then the drum sampling experiment
-(Fig. 8): `--samples` windows per method at the expert's hover pose before its first strike and
-after its third. It writes
+(`python -m app.reproduce` is the same command.) For every (task, method) with a checkpoint
+under assets/checkpoints/<task>/<method>/ (or $DIFFCONTROL_ASSETS) it runs the task's
+experiments (`app.catalogue.TaskInfo.experiments`), each through `app.episode.Episode` with the
+task's `EvalProtocol` (the seeds and step numbers of `diffcontrol eval`):
 
-    <out>/table.md        Table II: methods x (duck, drum) success, durations, execution gaps,
-                          occluded duck success, each beside the paper's number
-    <out>/results.json    everything, with the command line, machine, date and git commit
-    <out>/*.png           success, execution gap, drum sampling and occlusion figures
+    eval        `diffcontrol eval`: Table II's success, durations, execution gaps
+    occlusion   `eval --occlude`: the camera blocked from the protocol's step on (Fig. 7 right)
+    move_duck   `eval --move-duck`: the duck moved 8-12 cm to a random free spot mid-episode
+    sampling    the drum sampling experiment (Fig. 8): `--samples` windows per method at the
+                expert's hover pose before its first strike and after its third
+
+It writes
+
+    <out>/table.md        Table II: methods x experiments, each beside the paper's number
+    <out>/results.json    everything, with the command line, machine, load, date and commit
+    <out>/*.png           success, execution gap, drum sampling and perturbation figures
     <out>/cache/*.json    one file per finished piece, keyed by (experiment, task, method,
                           trials, seed, checkpoint fingerprint); a rerun skips those
                           (--fresh ignores them)
 
 Methods without a checkpoint are listed as "not trained". Nothing here is tuned to the
-result: the seeds, the trial counts and the occlusion step are fixed before any rollout.
+result: the seeds, the trial counts and the perturbation steps are fixed before any rollout.
 """
 
 from __future__ import annotations
@@ -33,28 +38,23 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from app.catalogue import METHODS, PROTOCOL, method, task, task_names
+
 REPO = Path(__file__).resolve().parent.parent
-TASKS = ("duck", "drum")
-#: Table II's row order (the paper's).
-METHODS = ("image_bc", "modattn", "bcz_lstm", "diffusion_policy", "diff_control")
-NAMES = {
-    "image_bc": "Image-BC",
-    "modattn": "ModAttn",
-    "bcz_lstm": "BC-Z LSTM",
-    "diffusion_policy": "Diffusion Policy",
-    "diff_control": "Diff-Control",
-}
-#: The paper's success rates on the real robot (Table II, Fig. 7 right), fractions.
-PAPER = {
-    "image_bc": {"duck": 0.16, "drum": 0.00, "duck_occluded": 0.00},
-    "modattn": {"duck": 0.12, "drum": 0.00, "duck_occluded": 0.00},
-    "bcz_lstm": {"duck": 0.36, "drum": 0.00, "duck_occluded": 0.10},
-    "diffusion_policy": {"duck": 0.76, "drum": 0.24, "duck_occluded": 0.50},
-    "diff_control": {"duck": 0.84, "drum": 0.72, "duck_occluded": 0.80},
-}
+#: The tasks of Table II.
+TASKS = tuple(t for t in task_names() if task(t).in_table)
 #: Bump when a cached piece would no longer mean the same thing.
 CACHE_VERSION = 1
-QUICK = {"trials": 2, "occlusion_trials": 2, "samples": 4}
+DEFAULTS = {"trials": 25, "occlusion_trials": 25, "move_trials": 25, "samples": 10}
+QUICK = {"trials": 2, "occlusion_trials": 2, "move_trials": 2, "samples": 4}
+#: experiment -> the request switches of its evaluation, the setting giving its trials, and
+#: its key in a method's results row (formatted with the task).
+EXPERIMENTS = {
+    "eval": ({}, "trials", "{task}"),
+    "occlusion": ({"occlude": True}, "occlusion_trials", "{task}_occluded"),
+    "move_duck": ({"move_duck": True}, "move_trials", "{task}_moved"),
+    "sampling": (None, "samples", None),
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,7 +64,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--occlusion-trials",
         type=int,
-        help="duck rollouts per method with the camera blocked (default 10; --quick: 2)",
+        help=f"duck rollouts per method with the camera blocked from control step "
+        f"{PROTOCOL.occlude_from_step} (default 25; --quick: 2)",
+    )
+    p.add_argument(
+        "--move-trials",
+        type=int,
+        help=f"duck rollouts per method with the duck moved at control step "
+        f"{PROTOCOL.move_duck_at_step} (default 25; --quick: 2)",
     )
     p.add_argument(
         "--samples",
@@ -77,9 +84,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out", help="output folder (default docs/results; --quick: docs/results/quick)"
     )
-    p.add_argument(
-        "--quick", action="store_true", help="a smoke run: 2 trials, 2 occluded, 4 samples"
-    )
+    p.add_argument("--quick", action="store_true", help="a smoke run: 2 trials of each, 4 samples")
     p.add_argument("--fresh", action="store_true", help="ignore cached pieces and redo them")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
@@ -89,7 +94,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class Piece:
     """One cached unit of work: an evaluation, an occluded evaluation or a sampling run."""
 
-    kind: str  # "eval" | "occlusion" | "sampling"
+    kind: str  # an EXPERIMENTS key
     task: str
     method: str
     count: int  # trials, or samples for "sampling"
@@ -103,7 +108,7 @@ class Piece:
 def _settings(args: argparse.Namespace) -> dict:
     from app.cli import CliError
 
-    defaults = QUICK if args.quick else {"trials": 25, "occlusion_trials": 10, "samples": 10}
+    defaults = QUICK if args.quick else DEFAULTS
     out = {k: getattr(args, k) if getattr(args, k) is not None else v for k, v in defaults.items()}
     for key, value in out.items():
         if value < 1:
@@ -165,58 +170,60 @@ def _write_json(path: Path, data: dict) -> None:
 # ---- the drum sampling experiment (Fig. 8) --------------------------------------------------
 
 
-def hover_moments(image_size: int, seed: int = 10_000) -> dict:
+def hover_moments(image_size: int, seed: int | None = None) -> dict:
     """Replay the drum expert for one episode and return its two hover moments.
 
     "before": the step at which the expert issues its first strike (the arm still hovers);
     "after": the first step of its rest after the third strike. For each: the observation,
     the episode's instruction, the previous window in the training convention (the expert's
     actions [t - h, t - h + W), the window a policy executing h per call generated h steps
-    earlier, padded with the last action past the episode's end as the dataset pads), the
+    earlier, padded at the episode's ends as `policy.dataset.WindowDataset` pads), the
     expert's own next window actions[t : t + W], and the drum head's height.
     """
     import numpy as np
+    import torch
 
-    import scenes
+    from app.episode import Episode, ExpertDriver
+    from policy.dataset import WindowDataset
 
-    cfg = scenes.task_config("drum")
-    env = scenes.make("drum", image_size=image_size)
+    seed = PROTOCOL.seed_offset if seed is None else seed
+    drum = task("drum")
+    env = drum.make_env(image_size=image_size)
+    driver = ExpertDriver()
+    observations, actions, phases = [], [], []
+
+    def record(event) -> None:
+        if event.action is not None:
+            actions.append(event.action)
+            phases.append(driver.expert.phase)
+        observations.append(event.obs)
+
     try:
-        obs, info = env.reset(seed=seed)
-        expert = scenes.expert(env)
-        observations, actions, phases = [], [], []
-        done = False
-        while not done:
-            action = expert(obs, info)
-            observations.append(obs)
-            actions.append(action)
-            phases.append(expert.phase)
-            obs, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
+        # Every frame rendered: the moments' observations are read from the record.
+        episode = Episode(env, driver, seed, observer=record, render_every_step=True)
+        result = episode.run()
+        info = episode.info
         head_z = float(info["target_pos"][2])
-        instruction = env.unwrapped.instruction
+        instruction = episode.instruction
     finally:
         env.close()
-    if not info["success"]:
-        raise RuntimeError(f"The drum expert failed on seed {seed} ({info['failure']}).")
+    if not result.success:
+        raise RuntimeError(f"The drum expert failed on seed {seed} ({result.failure}).")
     actions = np.asarray(actions)
     steps = {
         "before": phases.index("strike"),
         "after": phases.index("rest"),
     }
-    W, h = cfg.window, cfg.execution_horizon
-    last = len(actions) - 1
-
-    def window(start: int) -> np.ndarray:
-        return actions[np.clip(np.arange(start, start + W), 0, last)]
-
+    cfg = env.unwrapped.config
+    windows = WindowDataset(actions, [len(actions)], cfg.window, cfg.execution_horizon)
     out = {}
     for name, t in steps.items():
+        batch = windows.batch(torch.tensor([t]))
         out[name] = {
             "step": t,
             "obs": observations[t],
-            "prev_window": window(t - h),
-            "expert_window": window(t),
+            "prev_window": batch["prev_action"][0].numpy(),
+            "expert_window": batch["action"][0].numpy(),
             "hover_z": float(observations[t]["ee_pose"][2]),
         }
     return {"moments": out, "head_z": head_z, "instruction": instruction, "seed": seed}
@@ -263,6 +270,7 @@ def drum_sampling(executor, moments: dict, num_samples: int, seed: int) -> dict:
 
 
 def _run_piece(piece: Piece, seed: int, device: str, progress: bool, moments_for) -> dict:
+    from app.catalogue import EvalRequest
     from app.checkpoints import load_executor
     from app.rollout import evaluate_task
 
@@ -270,44 +278,33 @@ def _run_piece(piece: Piece, seed: int, device: str, progress: bool, moments_for
     if piece.kind == "sampling":
         moments = moments_for(executor.config.image_size or 96)
         return {"sampling": drum_sampling(executor, moments, piece.count, seed)}
-    from app.catalogue import EvalRequest
-
-    request = EvalRequest(
-        trials=piece.count, seed=seed, occlude=piece.kind == "occlusion", progress=progress
-    )
-    metrics = evaluate_task(executor, piece.task, request)
-    return {"metrics": metrics}
+    switches = EXPERIMENTS[piece.kind][0]
+    request = EvalRequest(trials=piece.count, seed=seed, progress=progress, **switches)
+    return {"metrics": evaluate_task(executor, piece.task, request)}
 
 
-def _machine() -> dict:
-    import platform
+def _plan(settings: dict) -> tuple[dict, dict, list[Piece]]:
+    """(checkpoints, not_trained, pieces): every experiment of every trained (task, method)."""
+    from app.checkpoints import available_methods
 
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-    }
-
-
-def _git() -> dict:
-    import subprocess
-
-    def git(*cmd: str) -> str | None:
-        try:
-            res = subprocess.run(
-                ["git", *cmd], cwd=REPO, capture_output=True, text=True, timeout=20
-            )
-        except (OSError, subprocess.TimeoutExpired):
-            return None
-        return res.stdout.strip() if res.returncode == 0 else None
-
-    status = git("status", "--porcelain", "--untracked-files=no")
-    return {
-        "commit": git("rev-parse", "HEAD"),
-        "dirty": bool(status) if status is not None else None,
-    }
+    not_trained: dict[str, dict[str, str]] = {}
+    checkpoints: dict[str, dict[str, dict]] = {}
+    pieces: list[Piece] = []
+    for name in settings["tasks"]:
+        status = available_methods(name)
+        for m in settings["methods"]:
+            if status[m] is not None:
+                not_trained.setdefault(name, {})[m] = status[m]
+                continue
+            checkpoints.setdefault(name, {})[m] = checkpoint_fingerprint(name, m)
+    # Experiment by experiment (all plain evaluations first), so a partial run fills Table II.
+    for kind, (_, count_key, _) in EXPERIMENTS.items():
+        for name in settings["tasks"]:
+            if kind not in task(name).experiments:
+                continue
+            for m in checkpoints.get(name, {}):
+                pieces.append(Piece(kind, name, m, settings[count_key]))
+    return checkpoints, not_trained, pieces
 
 
 def run(args: argparse.Namespace) -> int:
@@ -318,7 +315,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm.auto import tqdm
 
-    from app.checkpoints import assets_dir, available_methods
+    from app.checkpoints import assets_dir
     from policy.train import resolve_device
 
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
@@ -328,37 +325,22 @@ def run(args: argparse.Namespace) -> int:
     seed = args.seed
     progress = not args.no_progress
 
-    # What is trained, and the plan.
-    not_trained: dict[str, dict[str, str]] = {}
-    checkpoints: dict[str, dict[str, dict]] = {}
-    pieces: list[Piece] = []
-    for task in settings["tasks"]:
-        status = available_methods(task)
-        for method in settings["methods"]:
-            if status[method] is not None:
-                not_trained.setdefault(task, {})[method] = status[method]
-                continue
-            checkpoints.setdefault(task, {})[method] = checkpoint_fingerprint(task, method)
-            pieces.append(Piece("eval", task, method, settings["trials"]))
-    for method in checkpoints.get("duck", {}):
-        pieces.append(Piece("occlusion", "duck", method, settings["occlusion_trials"]))
-    for method in checkpoints.get("drum", {}):
-        pieces.append(Piece("sampling", "drum", method, settings["samples"]))
+    checkpoints, not_trained, pieces = _plan(settings)
     if not pieces:
         raise CliError(
             f"No trained checkpoint under {assets_dir() / 'checkpoints'} for "
             f"{', '.join(settings['tasks'])} x {', '.join(settings['methods'])}; "
             "train some first (diffcontrol train) or set $DIFFCONTROL_ASSETS."
         )
-    for task, missing in not_trained.items():
-        for method in missing:
-            print(f"not trained: {method} on {task}", file=sys.stderr)
+    for name, missing in not_trained.items():
+        for m in missing:
+            print(f"not trained: {m} on {name}", file=sys.stderr)
 
     moments_cache: dict[int, dict] = {}
 
     def moments_for(image_size: int) -> dict:
         if image_size not in moments_cache:
-            moments_cache[image_size] = hover_moments(image_size, seed=10_000 + seed)
+            moments_cache[image_size] = hover_moments(image_size, seed=PROTOCOL.seed_offset + seed)
         return moments_cache[image_size]
 
     done: dict[Piece, dict] = {}
@@ -406,10 +388,13 @@ def run(args: argparse.Namespace) -> int:
                     f"done: {label}: success {m['success_rate']:.0%} over {m['trials']} "
                     f"trials ({result['wall_s']:.0f} s)"
                 )
+    except KeyboardInterrupt:
+        bar.write("finished pieces are cached; run the same command again to go on")
+        raise
     finally:
         bar.close()
 
-    command = " ".join(["python -m app.reproduce", *getattr(args, "argv", [])])
+    command = " ".join(["diffcontrol reproduce", *getattr(args, "argv", [])])
     results = _assemble(command, settings, seed, checkpoints, not_trained, done, started)
     _write_json(out / "results.json", results)
     (out / "table.md").write_text(render_table(results))
@@ -421,13 +406,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _assemble(command, settings, seed, checkpoints, not_trained, done, started) -> dict:
+    from app.metadata import run_metadata
+
     rows: dict[str, dict] = {}
     sampling: dict[str, dict] = {}
     for piece, result in done.items():
         if piece.kind == "sampling":
             sampling[piece.method] = result["sampling"]
             continue
-        key = piece.task if piece.kind == "eval" else "duck_occluded"
+        key = EXPERIMENTS[piece.kind][2].format(task=piece.task)
         rows.setdefault(piece.method, {})[key] = {
             **result["metrics"],
             "wall_s": result["wall_s"],
@@ -435,18 +422,15 @@ def _assemble(command, settings, seed, checkpoints, not_trained, done, started) 
             "finished_at": result["finished_at"],
         }
     return {
-        "command": command,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **run_metadata(command),
         "wall_s": round(time.time() - started, 1),
-        "machine": _machine(),
-        "git": _git(),
         "settings": {
-            "trials": settings["trials"],
-            "occlusion_trials": settings["occlusion_trials"],
-            "samples": settings["samples"],
+            **{k: settings[k] for k in DEFAULTS},
             "seed": seed,
-            "episode_seeds": f"10000 + {seed} + i, i = 0 .. trials - 1",
-            "occluded_from_step": _occlude_step(),
+            "episode_seeds": f"{PROTOCOL.seed_offset} + {seed} + i, i = 0 .. trials - 1",
+            "occluded_from_step": PROTOCOL.occlude_from_step,
+            "duck_moved_at_step": PROTOCOL.move_duck_at_step,
+            "duck_move_cm": list(PROTOCOL.move_duck_offset_cm),
             "tasks": settings["tasks"],
             "methods": settings["methods"],
         },
@@ -454,18 +438,23 @@ def _assemble(command, settings, seed, checkpoints, not_trained, done, started) 
         "not_trained": not_trained,
         "results": rows,
         "drum_sampling": sampling,
-        "paper": PAPER,
+        "paper": {m: method(m).paper for m in settings["methods"]},
     }
-
-
-def _occlude_step() -> int:
-    from app.catalogue import PROTOCOL
-
-    return PROTOCOL.occlude_from_step
 
 
 def _pct(x: float) -> str:
     return f"{100 * x:.0f}%"
+
+
+def _columns(tasks: list[str]) -> list[tuple[str, str]]:
+    """(results key, header) of the success columns: each task, then its perturbed runs."""
+    cols = [(t, f"{t} success") for t in tasks]
+    for t in tasks:
+        if "occlusion" in task(t).experiments:
+            cols.append((f"{t}_occluded", f"{t} occluded"))
+        if "move_duck" in task(t).experiments:
+            cols.append((f"{t}_moved", f"{t} moved"))
+    return cols
 
 
 def render_table(results: dict) -> str:
@@ -473,63 +462,70 @@ def render_table(results: dict) -> str:
     s = results["settings"]
     rows = results["results"]
     tasks = s["tasks"]
+    paper = results["paper"]
+    columns = _columns(tasks)
     head = ["Method"]
-    for task in tasks:
-        head += [f"{task} success", "paper"]
-    if "duck" in tasks:
-        head += ["duck occluded", "paper"]
-    head += [f"{task} duration (s)" for task in tasks]
-    head += [f"{task} exec. gap (cm)" for task in tasks]
+    for _, title in columns:
+        head += [title, "paper"]
+    head += [f"{t} duration (s)" for t in tasks]
+    head += [f"{t} exec. gap (cm)" for t in tasks]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for method in s["methods"]:
-        r = rows.get(method, {})
-        cells = [NAMES[method]]
-
-        def success(key: str, r=r) -> str:
-            if key not in r:
-                return "not trained"
-            return f"{_pct(r[key]['success_rate'])} ({r[key]['trials']})"
-
-        for task in tasks:
-            cells += [success(task), _pct(PAPER[method][task])]
-        if "duck" in tasks:
-            cells += [success("duck_occluded"), _pct(PAPER[method]["duck_occluded"])]
-        for task in tasks:
+    for m in s["methods"]:
+        r = rows.get(m, {})
+        cells = [method(m).label]
+        for key, _ in columns:
             cells.append(
-                f"{r[task]['duration_mean']:.1f} ± {r[task]['duration_se']:.1f}"
-                if task in r
-                else "—"
+                f"{_pct(r[key]['success_rate'])} ({r[key]['trials']})"
+                if key in r
+                else "not trained"
             )
-        for task in tasks:
+            cells.append(_pct(paper[m][key]) if key in paper.get(m, {}) else "—")
+        for t in tasks:
             cells.append(
-                f"{r[task]['execution_gap_mean']:.2f} ± {r[task]['execution_gap_se']:.2f}"
-                if task in r
+                f"{r[t]['duration_mean']:.1f} ± {r[t]['duration_se']:.1f}" if t in r else "—"
+            )
+        for t in tasks:
+            cells.append(
+                f"{r[t]['execution_gap_mean']:.2f} ± {r[t]['execution_gap_se']:.2f}"
+                if t in r
                 else "—"
             )
         lines.append("| " + " | ".join(cells) + " |")
     commit = (results["git"].get("commit") or "unknown")[:10]
     machine = results["machine"]
+    load = machine.get("load_average")
+    perturbed = []
+    if any(k.endswith("_occluded") for k, _ in columns):
+        perturbed.append(
+            f"{s['occlusion_trials']} duck trials with the camera blocked from control step "
+            f"{s['occluded_from_step']} on"
+        )
+    if any(k.endswith("_moved") for k, _ in columns):
+        low, high = s.get("duck_move_cm", PROTOCOL.move_duck_offset_cm)
+        perturbed.append(
+            f"{s['move_trials']} duck trials with the duck moved {low:g}-{high:g} cm to a "
+            f"random free spot at control step {s['duck_moved_at_step']}"
+        )
     notes = [
         "",
         f"Ours: simulated UR5e, {s['trials']} trials per task and method (episode seeds "
-        f"{10_000 + s['seed']} onwards; success rate with the trial count in brackets)"
-        + (
-            f", {s['occlusion_trials']} duck trials with the camera blocked from control step "
-            f"{s['occluded_from_step']} on"
-            if "duck" in tasks
-            else ""
-        )
-        + ". Paper: real robot, 25 trials (Table II, Fig. 7). "
+        f"{PROTOCOL.seed_offset + s['seed']} onwards; success rate with the trial count in "
+        "brackets)"
+        + "".join(f", {p}" for p in perturbed)
+        + ". Paper: real robot, 25 trials (Table II, Fig. 7); it has no moved-duck number. "
         "Durations are simulated seconds over all trials (failures included), mean ± se; "
-        "execution gaps are over every replan, mean ± se.",
+        "execution gaps (last executed action of a window to the first of the next) are over "
+        "every replan, mean ± se.",
         "",
         f"`{results['command']}` at commit {commit} on {machine['platform']} "
-        f"({machine['cpu_count']} CPUs), {results['date']}.",
+        f"({machine['cpu_count']} CPUs"
+        + (f", load average {load[0]:.1f} at the end" if load else "")
+        + f"), {results['date']}.",
     ]
-    missing = sorted({m for task in results["not_trained"].values() for m in task})
+    missing = sorted({m for t in results["not_trained"].values() for m in t})
     if missing:
         notes += ["", "Not trained: " + ", ".join(
-            f"{NAMES[m]} ({', '.join(t for t, ms in results['not_trained'].items() if m in ms)})"
+            f"{method(m).label} ({', '.join(t for t, ms in results['not_trained'].items() if m in ms)})"
             for m in missing
         ) + "."]  # fmt: skip
     return "\n".join(lines + notes) + "\n"
@@ -542,10 +538,11 @@ def draw_figures(results: dict, out: Path) -> list[str]:
     methods = results["settings"]["methods"]
     rows = results["results"]
     tasks = results["settings"]["tasks"]
+    paper = results["paper"]
     written = []
     success = {t: {m: r[t]["success_rate"] for m, r in rows.items() if t in r} for t in tasks}
     if any(success.values()):
-        figures.success_figure(success, PAPER, methods, NAMES, out / "success.png")
+        figures.success_figure(success, paper, methods, out / "success.png")
         written.append("success.png")
     gaps = {
         t: {
@@ -556,51 +553,36 @@ def draw_figures(results: dict, out: Path) -> list[str]:
         for t in tasks
     }
     if any(gaps.values()):
-        figures.execution_gap_figure(gaps, methods, NAMES, out / "execution_gap.png")
+        figures.execution_gap_figure(gaps, methods, out / "execution_gap.png")
         written.append("execution_gap.png")
     if results["drum_sampling"]:
-        figures.sampling_figure(results["drum_sampling"], methods, NAMES, out / "drum_sampling.png")
+        figures.sampling_figure(results["drum_sampling"], methods, out / "drum_sampling.png")
         written.append("drum_sampling.png")
-    occluded = {
-        m: r["duck_occluded"]["success_rate"] for m, r in rows.items() if "duck_occluded" in r
-    }
-    if occluded:
-        figures.occlusion_figure(
-            occluded,
+    for key, name, title in (
+        ("duck_occluded", "occlusion.png", "with the camera blocked mid-episode"),
+        ("duck_moved", "duck_moved.png", "with the duck moved mid-episode"),
+    ):
+        perturbed = {m: r[key] for m, r in rows.items() if key in r}
+        if not perturbed:
+            continue
+        figures.perturbation_figure(
+            {m: v["success_rate"] for m, v in perturbed.items()},
             {m: r["duck"]["success_rate"] for m, r in rows.items() if "duck" in r},
-            {m: PAPER[m]["duck_occluded"] for m in methods},
+            {m: paper[m][key] for m in methods if key in paper.get(m, {})},
             methods,
-            NAMES,
-            {m: r["duck_occluded"]["trials"] for m, r in rows.items() if "duck_occluded" in r},
-            out / "occlusion.png",
+            {m: v["trials"] for m, v in perturbed.items()},
+            title,
+            out / name,
         )
-        written.append("occlusion.png")
+        written.append(name)
     return written
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m app.reproduce",
-        description="Regenerate Table II, the occlusion experiment and the figures from the "
-        "shipped checkpoints (see docs/evaluation.md).",
-    )
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)
-    from app.cli import CliError
-    from policy.errors import PolicyError
-    from scenes.errors import SceneError
+    """`python -m app.reproduce ...`: the same as `diffcontrol reproduce ...`."""
+    from app.cli import main as cli_main
 
-    try:
-        return int(run(args) or 0)
-    except (CliError, PolicyError, SceneError) as exc:
-        print(f"reproduce: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(
-            "reproduce: interrupted (finished pieces are cached; rerun to go on)", file=sys.stderr
-        )
-        return 130
+    return cli_main(["reproduce", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -14,7 +14,8 @@ import time
 
 import numpy as np
 
-import scenes
+from app.catalogue import task
+from app.episode import Episode, ExpertDriver
 from scenes.drum_instructions import check_count
 
 
@@ -38,28 +39,25 @@ def main() -> None:
     except ValueError as exc:  # CountError is one
         parser.error(f"--counts {args.counts!r}: {exc}")
     runs = [(t, n) for t in args.task for n in (counts if t == "drum" else [None])]
-    for task, count in runs:
-        env = scenes.make(task, camera=False, **({} if count is None else {"target_hits": count}))
-        if args.quiet_time is not None and task == "drum":
+    for task_name, count in runs:
+        options = {} if count is None else {"target_hits": count}
+        env = task(task_name).make_env(camera=False, **options)
+        if args.quiet_time is not None and task_name == "drum":
             env.unwrapped.counter.quiet_time = args.quiet_time
-        policy = scenes.expert(env)
+        driver = ExpertDriver()
         lengths, failed = [], []
         start = time.perf_counter()
         for seed in range(args.seeds):
-            obs, info = env.reset(seed=seed)
-            steps = 0
-            while True:
-                obs, _, terminated, truncated, info = env.step(policy(obs, info))
-                steps += 1
-                if terminated or truncated:
-                    break
-            lengths.append(steps)
-            if count is not None and info["success"] and info["hits"] != count:
-                failed.append(f"{seed} (success with {info['hits']} hits)")
-            elif not info["success"]:
-                failed.append(f"{seed} ({info['failure'] or 'no success'})")
+            episode = Episode(env, driver, seed)
+            result = episode.run()
+            lengths.append(result.steps)
+            hits = episode.info.get("hits")
+            if count is not None and result.success and hits != count:
+                failed.append(f"{seed} (success with {hits} hits)")
+            elif not result.success:
+                failed.append(f"{seed} ({result.failure or 'no success'})")
         wall = time.perf_counter() - start
-        name = task if count is None else f"{task} N={count}"
+        name = task_name if count is None else f"{task_name} N={count}"
         print(
             f"{name}: {args.seeds - len(failed)}/{args.seeds} seeds succeed; episode length "
             f"{np.mean(lengths):.1f} +- {np.std(lengths):.1f} steps (min {min(lengths)}, "

@@ -20,25 +20,25 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-import scenes  # noqa: E402
+from app import catalogue  # noqa: E402
+from app.episode import Episode, ExpertDriver  # noqa: E402
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "img"
 
 
 def record(task: str, size: int, seed: int) -> tuple[list[np.ndarray], list[str]]:
-    env = scenes.make(task, image_size=size)
-    policy = scenes.expert(env)
-    obs, info = env.reset(seed=seed)
-    frames, labels = [obs["image"]], [_label(task, 0, info)]
-    step = 0
-    while True:
-        obs, _, terminated, truncated, info = env.step(policy(obs, info))
-        step += 1
-        frames.append(obs["image"])
-        labels.append(_label(task, step, info))
-        if terminated or truncated:
-            break
-    env.close()
+    """Every frame of one expert episode (the reset's included) and its label."""
+    frames, labels = [], []
+
+    def keep(event) -> None:
+        frames.append(event.obs["image"])
+        labels.append(_label(task, event.step, event.info))
+
+    env = catalogue.task(task).make_env(image_size=size)
+    try:
+        Episode(env, ExpertDriver(), seed, observer=keep, render_every_step=True).run()
+    finally:
+        env.close()
     return frames, labels
 
 
@@ -71,7 +71,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=3)
     args = parser.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
-    for task in ("duck", "drum"):
+    for task in catalogue.task_names(simulated=True):
         frames, labels = record(task, args.size, args.seed)
         idx = pick(task, frames, labels, args.frames)
         fig, axes = plt.subplots(1, len(idx), figsize=(2.0 * len(idx), 2.3), dpi=100)

@@ -1,7 +1,7 @@
 """The evaluation commands end to end on tiny, untrained checkpoints of the real classes.
 
 `diffcontrol eval` on duck and drum (two trials, --json), its refusal of an unrelated
-instruction, and `python -m app.reproduce --quick` writing the table, results.json and the
+instruction, and `diffcontrol reproduce --quick` (`python -m app.reproduce`) writing the table, results.json and the
 figures, with finished pieces cached so that a rerun does not redo them.
 """
 
@@ -110,10 +110,11 @@ def test_two_trial_eval_of_each_task_prints_its_metrics_as_json(assets):
         for key in METRIC_KEYS:
             assert np.isfinite(metrics[key]), (key, metrics)
         assert metrics["trials"] == 2 and metrics["seeds"] == [10_000, 10_001]
-        assert 0.0 <= metrics["success_rate"] <= 1.0
+        assert metrics["success_rate"] * 2 in (0.0, 1.0, 2.0)  # a share of the two episodes
         # Every episode lasts at least one window's executed actions and at most the limit.
         assert 0.8 - 1e-6 <= metrics["duration_mean"] <= {"duck": 15.0, "drum": 12.0}[task] + 1e-6
-        assert metrics["execution_gap_mean"] >= 0.0
+        # Diff-Control's consecutive windows never agree exactly where they overlap.
+        assert metrics["execution_gap_mean"] > 0.0
 
 
 def test_unrelated_instruction_is_refused_with_one_line(assets):
@@ -135,8 +136,8 @@ def test_help_lists_the_options():
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert res.returncode == 0
-    for option in ("--trials", "--occlusion-trials", "--methods", "--tasks", "--out",
-                   "--quick", "--fresh"):  # fmt: skip
+    for option in ("--trials", "--occlusion-trials", "--move-trials", "--methods", "--tasks",
+                   "--out", "--quick", "--fresh"):  # fmt: skip
         assert option in res.stdout
 
 
@@ -146,9 +147,10 @@ def test_unknown_method_is_one_line_exit_2(assets, tmp_path):
         cwd=REPO, env=_env(assets), capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert res.returncode == 2
+    from app.catalogue import METHODS
+
     assert res.stderr.strip().splitlines() == [
-        "reproduce: error: Unknown method(s) gpt; expected image_bc, modattn, bcz_lstm, "
-        "diffusion_policy, diff_control."
+        f"diffcontrol reproduce: error: Unknown method(s) gpt; expected {', '.join(METHODS)}."
     ]
 
 
@@ -157,8 +159,12 @@ def test_quick_reproduction_writes_table_json_and_figures_and_caches(assets, tmp
 
     monkeypatch.setenv("DIFFCONTROL_ASSETS", str(assets))
     out = tmp_path / "results"
-    argv = ["--quick", "--trials", "1", "--occlusion-trials", "1", "--samples", "3",
-            "--out", str(out), "--no-progress"]  # fmt: skip
+    from app.catalogue import METHODS
+
+    paper_methods = [m for m, info in METHODS.items() if info.paper]  # Table II's five
+    argv = ["--quick", "--trials", "1", "--occlusion-trials", "1", "--move-trials", "1",
+            "--samples", "3", "--out", str(out), "--no-progress",
+            "--methods", *paper_methods]  # fmt: skip
     assert reproduce.main(argv) == 0
 
     results = json.loads((out / "results.json").read_text())
@@ -168,10 +174,10 @@ def test_quick_reproduction_writes_table_json_and_figures_and_caches(assets, tmp
     assert set(rows) == {"diff_control", "diffusion_policy"}
     assert rows["diff_control"]["duck"]["trials"] == 1
     assert rows["diff_control"]["duck_occluded"]["occluded_from_step"] is not None
+    assert rows["diff_control"]["duck_moved"]["duck_moved_at_step"] is not None
+    assert len(rows["diff_control"]["duck_moved"]["duck_moves_cm"]) == 1
     assert rows["diffusion_policy"]["drum"]["seeds"] == [10_000]
-    assert results["not_trained"]["duck"].keys() == {
-        "image_bc", "modattn", "bcz_lstm", "diffusion_policy"
-    }  # fmt: skip
+    assert results["not_trained"]["duck"].keys() == set(paper_methods) - {"diff_control"}
     # Fig. 8's data: 3 windows of W = 16 steps per moment, the strike fraction a fraction.
     for method in ("diffusion_policy", "diff_control"):
         for moment in ("before", "after"):
@@ -186,11 +192,12 @@ def test_quick_reproduction_writes_table_json_and_figures_and_caches(assets, tmp
     table = (out / "table.md").read_text()
     assert table.count("not trained") >= 4 and "Diff-Control" in table and "84%" in table
     names = {p.name for p in out.glob("*.png")}
-    assert names == {"success.png", "execution_gap.png", "drum_sampling.png", "occlusion.png"}
+    assert names == {"success.png", "execution_gap.png", "drum_sampling.png", "occlusion.png",
+                     "duck_moved.png"}  # fmt: skip
     for name in names:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # 3 evaluations, 1 occluded evaluation and 2 sampling runs.
-    assert len(list((out / "cache").glob("*.json"))) == 6
+    # 3 evaluations, 1 occluded and 1 moved-duck evaluation and 2 sampling runs.
+    assert len(list((out / "cache").glob("*.json"))) == 7
 
     # A rerun reuses every finished piece: the cached metrics come back unchanged.
     assert reproduce.main(argv) == 0
