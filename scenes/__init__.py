@@ -1,6 +1,11 @@
 """MuJoCo-only: the task worlds, their physics, the controller, scripted experts.
 
 This package never imports torch; what it exchanges with `policy` is numpy arrays.
+
+The two task envs are registered with gymnasium ("diffcontrol/DuckScoop-v0",
+"diffcontrol/DrumBeats-v0"), and `make` builds them through `gymnasium.make`, so they come
+wrapped as any gymnasium env is: reset before the first step (order enforcing), the passive
+env checker, and the time limit. Attributes of the task itself are on `env.unwrapped`.
 """
 
 from __future__ import annotations
@@ -18,11 +23,23 @@ from scenes.config import TASKS, TaskConfig, task_config
 from scenes.errors import SceneError
 from scenes.experts import expert
 
-__all__ = ["TASKS", "TaskConfig", "expert", "make", "task_config"]
+__all__ = ["ENV_IDS", "TASKS", "TaskConfig", "expert", "make", "task_config"]
+
+# task -> gymnasium id, and the class behind it
+ENV_IDS = {"duck": "diffcontrol/DuckScoop-v0", "drum": "diffcontrol/DrumBeats-v0"}
+_ENTRY_POINTS = {"duck": "scenes.duck:DuckEnv", "drum": "scenes.drum:DrumEnv"}
+
+for _task, _env_id in ENV_IDS.items():
+    if _env_id not in gymnasium.registry:
+        gymnasium.register(
+            _env_id,
+            entry_point=_ENTRY_POINTS[_task],
+            max_episode_steps=task_config(_task).max_episode_steps,
+        )
 
 
 def make(task: str, image_size: int = 96, **options: Any) -> gymnasium.Env:
-    """A gymnasium.Env for "duck" or "drum".
+    """A gymnasium.Env for "duck" or "drum", as `gymnasium.make(ENV_IDS[task])` builds it.
 
     Args:
         task: "duck" (Duck Scoop) or "drum" (Drum Beats).
@@ -31,15 +48,7 @@ def make(task: str, image_size: int = 96, **options: Any) -> gymnasium.Env:
             `render_mode="rgb_array"` makes `env.render()` return the camera image;
             drum only: `target_hits=N` asks for N strikes (1-5, default 3) in every episode.
     """
-    if task == "duck":
-        from scenes.duck import DuckEnv
-
-        env_cls = DuckEnv
-    elif task == "drum":
-        from scenes.drum import DrumEnv
-
-        env_cls = DrumEnv
-    else:
+    if task not in ENV_IDS:
         raise SceneError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
     allowed = {"camera", "render_mode"} | ({"target_hits"} if task == "drum" else set())
     unknown = set(options) - allowed
@@ -48,4 +57,4 @@ def make(task: str, image_size: int = 96, **options: Any) -> gymnasium.Env:
             f"Unknown option(s) {', '.join(sorted(unknown))} for scenes.make; "
             f"expected {', '.join(sorted(allowed))}."
         )
-    return env_cls(image_size=image_size, **options)
+    return gymnasium.make(ENV_IDS[task], image_size=image_size, **options)

@@ -102,6 +102,7 @@ class ArmTaskEnv(gymnasium.Env):
         self.episode_id = 0
         self.episode_seed = 0
         self.steps = 0
+        self._episode_over = False  # stepping on after the end is an error, not more physics
         self._q_cmd = HOME_QPOS.copy()
         self._last_target = np.zeros(7)
 
@@ -150,6 +151,7 @@ class ArmTaskEnv(gymnasium.Env):
         self.episode_seed = int(rng.integers(2**31))
         self.episode_id += 1
         self.steps = 0
+        self._episode_over = False
         self._apply_occluder()
         mujoco.mj_forward(model, data)
         self._last_image = None  # a new episode always starts from a fresh frame
@@ -160,6 +162,11 @@ class ArmTaskEnv(gymnasium.Env):
     def step(
         self, action: np.ndarray
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._episode_over:
+            raise SceneError(
+                f"The episode ended at step {self.steps} (terminated or truncated); "
+                "call reset() before stepping again."
+            )
         target = self.check_action(action)
         target = self.clip_action(target)
         q_goal = self.controller.solve(target[:3], rpy_to_quat(target[3:6]), self._q_cmd)
@@ -182,6 +189,7 @@ class ArmTaskEnv(gymnasium.Env):
         if not terminated and self.steps >= self.config.max_episode_steps:
             truncated = True
             failure = "time limit"
+        self._episode_over = bool(terminated or truncated)
         return (
             self._observation(),
             reward,
@@ -202,6 +210,9 @@ class ArmTaskEnv(gymnasium.Env):
     # ----------------------------------------------------------------- helpers
     def check_action(self, action: Any) -> np.ndarray:
         """The action as a (7,) float64 array; raises ActionError and changes nothing."""
+        if np.iscomplexobj(action):
+            # float64 conversion would silently drop the imaginary part.
+            raise ActionError(f"The action must be real numbers, got complex values {action!r}.")
         try:
             arr = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as exc:
@@ -268,7 +279,10 @@ class ArmTaskEnv(gymnasium.Env):
             return np.zeros((self.image_size, self.image_size, 3), np.uint8)
         if self.render_every_step or self._last_image is None:
             self._last_image = self._camera.render(self.data)
-        return self._last_image
+            return self._last_image
+        # A kept frame is handed out as a copy: each observation owns its array (the
+        # gymnasium env checker flags observations that share one).
+        return self._last_image.copy()
 
     def _observation(self) -> dict[str, np.ndarray]:
         return {"image": self._image(), "ee_pose": self.ee_pose()}
