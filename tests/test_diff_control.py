@@ -92,3 +92,51 @@ def test_a_previous_window_of_the_wrong_shape_is_rejected(base):
     dc = DiffControlPolicy.from_base(base)
     with pytest.raises(ConfigError, match=r"prev_action should have shape \(1, 8, 2\)"):
         dc.sample({"state": torch.randn(1, 3)}, prev_action=torch.zeros(1, 7, 2))
+
+
+@pytest.fixture
+def steered(base):
+    """Diff-Control whose transition model has moved off its initialisation, as stage two
+    leaves it: the zero convolutions are no longer zero."""
+    dc = DiffControlPolicy.from_base(base)
+    torch.manual_seed(5)
+    with torch.no_grad():
+        for p in dc.transition.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return dc.eval()
+
+
+def test_the_prediction_follows_the_previous_windows_content(steered):
+    """Not merely "a residual when a window is given": which window it is matters, row by row,
+    and the same window gives the same prediction."""
+    torch.manual_seed(0)
+    x = torch.randn(4, 8, 2)
+    t = torch.randint(0, 20, (4,))
+    with torch.no_grad():
+        cond = steered.encode_obs({"state": torch.randn(4, 3)})
+        prev_a = torch.rand(4, 8, 2) * 2 - 1
+        prev_b = torch.rand(4, 8, 2) * 2 - 1
+        eps_a = steered.predict_noise(x, t, cond, prev_a)
+        eps_a_again = steered.predict_noise(x, t, cond, prev_a.clone())
+        eps_b = steered.predict_noise(x, t, cond, prev_b)
+        mixed = prev_a.clone()
+        mixed[0] = prev_b[0]
+        eps_mixed = steered.predict_noise(x, t, cond, mixed)
+    assert torch.equal(eps_a, eps_a_again)
+    for row in range(4):
+        assert not torch.allclose(eps_a[row], eps_b[row], atol=1e-4), row
+    # Changing one row's previous window changes that row's prediction and no other.
+    assert torch.allclose(eps_mixed[0], eps_b[0], atol=1e-5)
+    assert torch.allclose(eps_mixed[1:], eps_a[1:], atol=1e-5)
+
+
+def test_sampled_windows_follow_the_previous_window(steered):
+    obs = {"state": torch.randn(1, 3)}
+    prev_a = torch.linspace(-1, 1, 16).reshape(1, 8, 2)
+    prev_b = -prev_a
+
+    def sample(prev):
+        return steered.sample(obs, 2, prev, generator=torch.Generator().manual_seed(11))
+
+    assert torch.equal(sample(prev_a), sample(prev_a.clone()))
+    assert not torch.allclose(sample(prev_a), sample(prev_b), atol=1e-4)

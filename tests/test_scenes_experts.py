@@ -1,4 +1,5 @@
-"""The scripted experts do their tasks; the 100-seed success rates are a slow test."""
+"""The scripted experts do their tasks on a few seeds each (the success rate over 100 seeds
+is measured by `python scripts/expert_success.py`, not by a test)."""
 
 from __future__ import annotations
 
