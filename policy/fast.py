@@ -24,6 +24,7 @@ picks the backend and says once when it has to fall back.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import warnings
@@ -163,6 +164,10 @@ class _ResBlock(nn.Module):
     def film_size(self) -> int:
         return self.channels * (2 if self.film_scale else 1)
 
+    @property
+    def film_pieces(self) -> list[int]:
+        return [self.channels] * (2 if self.film_scale else 1)
+
     def film_rows(self, cond: torch.Tensor) -> torch.Tensor:
         """(N, cond_dim) -> (N, film_size): [scales of all branches, biases of all branches]."""
         outs = [lin(F.mish(cond)) for lin in self.films]
@@ -171,13 +176,10 @@ class _ResBlock(nn.Module):
         c = outs[0].shape[-1] // 2
         return torch.cat([o[:, :c] for o in outs] + [o[:, c:] for o in outs], dim=-1)
 
-    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, film: list[torch.Tensor]) -> torch.Tensor:
+        """x: (B, C_in, T); film: [scale, bias] or [bias], each (B, channels, 1)."""
         out = self.conv1(x)
-        if self.film_scale:
-            scale, bias = film[:, : self.channels, None], film[:, self.channels :, None]
-            out = out * scale + bias
-        else:
-            out = out + film[:, :, None]
+        out = out * film[0] + film[1] if self.film_scale else out + film[0]
         out = self.conv2(out)
         return out + (x if self.residual is None else self.residual(x))
 
@@ -234,6 +236,7 @@ class LeanDenoiser(nn.Module):
             self.prev_encoder = transition.prev_encoder
         self.blocks = [b for pair in blocks for b in pair]
         self.film_size = sum(b.film_size for b in self.blocks)
+        self.film_pieces = [n for b in self.blocks for n in b.film_pieces]
         self.requires_grad_(False)
 
     @staticmethod
@@ -277,13 +280,12 @@ class LeanDenoiser(nn.Module):
         inp = h
         if self.stacked:
             h = torch.cat([h, h + control], dim=1)
-        offset = 0
+        # One split of the FiLM row for all blocks (one operator, not two per block).
+        pieces = iter(torch.split(film[:, :, None], self.film_pieces, dim=1))
+        films = {id(b): [next(pieces) for _ in b.film_pieces] for b in self.blocks}
 
         def block(blk: _ResBlock, inp: torch.Tensor) -> torch.Tensor:
-            nonlocal offset
-            out = blk(inp, film[:, offset : offset + blk.film_size])
-            offset += blk.film_size
-            return out
+            return blk(inp, films[id(blk)])
 
         def down_mid(h, down, downsample, mid):
             skips = []
@@ -297,15 +299,12 @@ class LeanDenoiser(nn.Module):
         if self.stacked:
             skips = [m(s) for m, s in zip(self.merge[:-1], skips, strict=True)]
             h = self.merge[-1](h)
-        up_offset = offset
-        offset += sum(b.film_size for pair in self.up for b in pair)
         if self.separate:
             copy_skips, copy_mid = down_mid(
                 inp + control, self.copy_down, self.copy_downsample, self.copy_mid
             )
             skips = [s + m(c) for m, s, c in zip(self.merge[:-1], skips, copy_skips, strict=True)]
             h = h + self.merge[-1](copy_mid)
-        offset = up_offset
         for (res1, res2), up in zip(self.up, self.upsample, strict=True):
             h = torch.cat([h, skips.pop()], dim=1)
             h = up(block(res2, block(res1, h)))
@@ -421,6 +420,18 @@ def default_cache_dir() -> Path:
     return Path(root) / "fast"
 
 
+def _graph_path(cache_dir: Path, policy, module: nn.Module, part: str) -> Path:
+    """Cache file of an exported graph: named by task, method, part and a hash of the weights
+    and the versions that shape the graph, so a retrained checkpoint never reuses a stale one."""
+    digest = hashlib.sha1(f"{_GRAPH_VERSION}:{torch.__version__}:{part}".encode())
+    for name, tensor in module.state_dict().items():
+        digest.update(name.encode())
+        digest.update(str(tuple(tensor.shape)).encode())
+        digest.update(tensor.detach().contiguous().numpy().tobytes())
+    cfg = policy.config
+    return cache_dir / f"{cfg.task}-{cfg.method}-{part}-{digest.hexdigest()[:16]}.onnx"
+
+
 class FastSampler:
     """`DiffusionPolicy.sample` on the restructured network: the same windows, faster.
 
@@ -476,8 +487,11 @@ class FastSampler:
         #: the network given a previous window (Diff-Control), and the base alone (every
         #: diffusion policy; Diff-Control's first window of an episode).
         self.base = LeanDenoiser(policy.unet, w, a).eval()
+        # Stacked (grouped convolutions) has fewer operators, which is what onnxruntime's time
+        # follows; eager torch's grouped Conv1d is slower than two plain ones (docs/bench.md).
+        stack = backend == "onnxruntime"
         self.full = (
-            LeanDenoiser(policy.unet, w, a, transition, stack=False).eval() if transition else None
+            LeanDenoiser(policy.unet, w, a, transition, stack=stack).eval() if transition else None
         )
         self.encoder = LeanEncoder(policy.obs_encoder).eval()
         self._tables: dict[tuple[str, int], StepTable] = {}
@@ -486,15 +500,6 @@ class FastSampler:
         self._run_encoder = self._backend_encoder()
 
     # ---- building ----------------------------------------------------------------------
-    def _key(self, module: nn.Module, part: str) -> Path:
-        digest = hashlib.sha1(f"{_GRAPH_VERSION}:{torch.__version__}:{part}".encode())
-        for name, tensor in module.state_dict().items():
-            digest.update(name.encode())
-            digest.update(str(tuple(tensor.shape)).encode())
-            digest.update(tensor.detach().contiguous().numpy().tobytes())
-        cfg = self.policy.config
-        return self.cache_dir / f"{cfg.task}-{cfg.method}-{part}-{digest.hexdigest()[:16]}.onnx"
-
     def _backend_step(self, net: LeanDenoiser, part: str):
         step = LeanStep(net).eval()
         if self.backend == "torch":
@@ -509,7 +514,9 @@ class FastSampler:
         names = ["x", "film", "coef", "noise"]
         if net.prev_encoder is not None:
             args, names = (*args, torch.zeros(b, a, w)), [*names, "control"]
-        return _OrtModule(step, args, names, self._key(step, part), self.threads)
+        return _OrtModule(
+            step, args, names, _graph_path(self.cache_dir, self.policy, step, part), self.threads
+        )
 
     def _backend_encoder(self):
         if self.backend == "torch":
@@ -527,7 +534,7 @@ class FastSampler:
             self.encoder,
             args,
             ["state", "image", "lang"],
-            self._key(self.encoder, "encoder"),
+            _graph_path(self.cache_dir, self.policy, self.encoder, "encoder"),
             self.threads,
         )
 
@@ -595,3 +602,176 @@ class FastSampler:
             x = run(x, films[k].contiguous(), table.coef[k], noise, control)
         x = policy.action_normalizer.unnormalize(x.clamp(-1.0, 1.0))
         return x.reshape(b, num_samples, cfg.window, cfg.action_dim)
+
+
+class _RegressionGraph(nn.Module):
+    """A regression baseline's network on plain tensors, for export.
+
+    forward(state (B, S), image (B, 3, H, H), lang (B, L)[, prev (B, W, A) raw]) -> (B, W, A)
+    normalised; an input with size 0 in dimension 1 is absent. The checks on the inputs run in
+    Python before the call (`FastRegression.sample`), not in the graph.
+    """
+
+    def __init__(self, policy, with_prev: bool) -> None:
+        super().__init__()
+        from policy.modattn import ModAttnPolicy
+
+        self.policy = policy
+        self.with_prev = with_prev
+        self.modattn = isinstance(policy, ModAttnPolicy)
+
+    def forward(self, state, image, lang, prev=None):
+        obs = {k: v for k, v in (("state", state), ("image", image), ("lang", lang)) if v.shape[1]}
+        if self.modattn:
+            return self.policy.forward_modules(obs)["action"]
+        return self.policy.predict_window(obs, prev if self.with_prev else None)
+
+
+@contextlib.contextmanager
+def _checks_skipped(policy):
+    """The policy's input checks as no-ops while it is traced: they read values and shapes
+    as Python numbers, which a trace cannot hold; `sample` runs them before each call."""
+    b = lambda batch, need_action: next(iter(batch.values())).shape[0]  # noqa: E731
+    policy.check_batch, policy.check_prev_action = b, lambda prev, size: None
+    vision = getattr(policy, "vision", None)
+    if vision is not None:
+        vision._check = lambda x, film: None
+    try:
+        yield
+    finally:
+        del policy.check_batch, policy.check_prev_action
+        if vision is not None:
+            del vision._check
+
+
+class FastRegression:
+    """`sample` of a regression baseline (Image-BC, BC-Z LSTM, ModAttn) run by onnxruntime.
+
+    The same contract as the policy's `sample`; the windows equal the eager ones up to float
+    rounding. Graphs are exported once per policy and cached like `FastSampler`'s.
+    """
+
+    backend = "onnxruntime"
+
+    def __init__(self, policy, threads: int | None = None, cache_dir=None) -> None:
+        if not onnxruntime_available():
+            raise ConfigError("The regression baselines' fast path needs onnxruntime installed.")
+        self.policy = policy.eval()
+        self.threads = int(threads or torch.get_num_threads())
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        self._graphs: dict[bool, _OrtModule] = {}
+        self.graph(False)
+        if policy.uses_history:
+            self.graph(True)
+
+    def graph(self, with_prev: bool) -> _OrtModule:
+        if with_prev not in self._graphs:
+            cfg, b = self.policy.config, 2
+            module = _RegressionGraph(self.policy, with_prev).eval()
+            args = [
+                torch.rand(b, cfg.state_dim),
+                torch.rand(b, 3, cfg.image_size, cfg.image_size)
+                if cfg.image_size
+                else torch.zeros(b, 0),
+                torch.rand(b, cfg.lang_dim) if cfg.lang_dim else torch.zeros(b, 0),
+            ]
+            names = ["state", "image", "lang"]
+            if with_prev:
+                args.append(torch.rand(b, cfg.window, cfg.action_dim))
+                names.append("prev")
+            part = "prev" if with_prev else "noprev"
+            path = _graph_path(self.cache_dir, self.policy, module, part)
+            with torch.no_grad(), _checks_skipped(self.policy):
+                self._graphs[with_prev] = _OrtModule(module, tuple(args), names, path, self.threads)
+        return self._graphs[with_prev]
+
+    @torch.no_grad()
+    def sample(
+        self,
+        obs: dict[str, torch.Tensor],
+        num_samples: int = 1,
+        prev_action: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        from policy.image_bc import repeat_window
+
+        policy, cfg = self.policy, self.policy.config
+        b = policy.check_batch(obs, need_action=False)
+        if cfg.image_size is not None:
+            policy.vision._check(obs["image"].float(), None)
+        with_prev = prev_action is not None and policy.uses_history
+        args = [
+            obs["state"].float().contiguous() if cfg.state_dim else torch.zeros(b, 0),
+            obs["image"].float().contiguous() if cfg.image_size else torch.zeros(b, 0),
+            obs["lang"].float().contiguous() if cfg.lang_dim else torch.zeros(b, 0),
+        ]
+        if with_prev:
+            policy.check_prev_action(prev_action, b)
+            if not torch.isfinite(prev_action).all():
+                raise ConfigError("'prev_action' contains NaN or infinite values.")
+            args.append(prev_action.float().contiguous())
+        window = self.graph(with_prev)(*args)
+        return repeat_window(policy, window, num_samples)
+
+
+def make_fast(policy, backend: str = "auto", threads: int | None = None, cache_dir=None):
+    """The fastest available sampler for `policy`, with the policy's `sample` contract.
+
+    Diffusion methods get a `FastSampler`, the regression baselines a `FastRegression`. Where
+    neither can be built (onnxruntime missing for a baseline, an export that fails), the policy
+    itself is returned, eager, and a warning says so once per reason.
+    """
+    from policy.diffusion_policy import DiffusionPolicy
+
+    try:
+        if isinstance(policy, DiffusionPolicy):
+            return FastSampler(policy, backend=backend, threads=threads, cache_dir=cache_dir)
+        if backend == "torch":
+            return policy
+        return FastRegression(policy, threads=threads, cache_dir=cache_dir)
+    except Exception as exc:  # noqa: BLE001 - any failure of the fast path means eager
+        _say_once(
+            f"No fast path for {policy.config.method} ({type(exc).__name__}: {exc}); "
+            "running it eager."
+        )
+        return policy
+
+
+def sampler_backend(sampler) -> str:
+    """ "onnxruntime", "torch" or "eager" (the policy itself) for what `make_fast` returned."""
+    return getattr(sampler, "backend", "eager")
+
+
+# ---------------------------------------------------------------------------------------
+# Threads
+
+#: Torch's intra-op threads for inference unless DIFFCONTROL_THREADS says otherwise.
+#: One thread: a window is hundreds of small operators, a second thread halves little of
+#: each, and with other jobs on the cores an OpenMP team that waits for a descheduled member
+#: makes a call many times slower (docs/bench.md has the measurement).
+DEFAULT_INFERENCE_THREADS = 1
+
+
+def set_inference_threads(threads: int | None = None) -> int:
+    """Choose the threads policy inference runs on, for eval, bench and the demo.
+
+    `threads` if given, else $DIFFCONTROL_THREADS, else DEFAULT_INFERENCE_THREADS. Sets
+    torch's intra-op threads and (if torch has not started its inter-op pool yet) one inter-op
+    thread; the fast path's onnxruntime sessions read the same number. Returns it.
+    """
+    if threads is None:
+        env = os.environ.get("DIFFCONTROL_THREADS", "").strip()
+        if env:
+            if not env.isdigit() or int(env) < 1:
+                raise ConfigError(f"DIFFCONTROL_THREADS should be a positive integer. Got {env!r}.")
+            threads = int(env)
+        else:
+            threads = DEFAULT_INFERENCE_THREADS
+    if threads < 1:
+        raise ConfigError(f"Inference threads should be at least 1. Got {threads}.")
+    torch.set_num_threads(threads)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:
+        pass  # the inter-op pool already started; it is unused by inference here
+    return threads

@@ -4,11 +4,16 @@
 window for each observation, hands back the first `execution_horizon` actions of it, and keeps
 the window it generated as the condition of the next call (the state that makes Diff-Control
 stateful; stateless methods ignore it). Inputs and outputs are numpy arrays.
+
+With `fast=True` the windows come from `policy.fast.make_fast` (the same windows up to float
+rounding, several times faster). `submit`/`commit` sample the next window on a worker thread
+while the caller executes the current one (the demo's asynchronous world).
 """
 
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -25,6 +30,9 @@ class WindowExecutor:
         device: where the network runs.
         seed: makes the sampled windows of an episode reproducible.
         denoising_steps: overrides the diffusion methods' inference steps.
+        fast: sample with `policy.fast.make_fast(policy)` (exported graphs are cached on disk;
+            the first executor of a checkpoint pays the export once). Falls back to eager,
+            saying so once, where no fast path can be built.
     """
 
     def __init__(
@@ -33,9 +41,16 @@ class WindowExecutor:
         device: str | torch.device = "cpu",
         seed: int | None = None,
         denoising_steps: int | None = None,
+        fast: bool = False,
     ) -> None:
         self.policy = policy.to(device).eval()
         self.device = torch.device(device)
+        self.sampler = policy
+        if fast and self.device.type == "cpu":
+            from policy.fast import make_fast
+
+            self.sampler = make_fast(self.policy)
+        self._worker: ThreadPoolExecutor | None = None
         self.config = policy.config
         self.seed = seed
         self.denoising_steps = denoising_steps
@@ -126,7 +141,7 @@ class WindowExecutor:
         if self.policy.stochastic and steps is not None:
             kwargs["steps"] = int(steps)
         with torch.no_grad():
-            windows = self.policy.sample(
+            windows = self.sampler.sample(
                 batch,
                 num_samples=num_samples,
                 prev_action=prev_t,
@@ -134,6 +149,57 @@ class WindowExecutor:
                 **kwargs,
             )
         return windows[0].cpu().numpy()
+
+    def submit(
+        self,
+        obs: dict[str, np.ndarray],
+        num_samples: int = 1,
+        prev_window: np.ndarray | None = None,
+        denoising_steps: int | None = None,
+    ) -> Future:
+        """Start sampling on a worker thread; returns a Future of (N, W, A) windows.
+
+        The condition is `prev_window`, or the executor's previous window as it is at this call
+        (for asynchronous replanning: the window being executed). The observation is copied
+        before this returns, so the caller may step its simulation at once. Nothing changes in
+        the executor's state until the result is passed to `commit`. Calls run one at a time in
+        submission order; do not mix them with `plan`/`sample` of the same executor while one
+        is pending (they share its generator). The future's `latency_ms()` is the sampling time.
+        """
+        prev = self.prev_window if prev_window is None else self._check_window(prev_window)
+        obs = {k: np.array(v, copy=True) for k, v in obs.items()}
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
+        timing = {"ms": float("nan")}
+
+        def job() -> np.ndarray:
+            start = time.perf_counter()
+            samples = self.sample(obs, max(1, num_samples), prev, denoising_steps)
+            timing["ms"] = (time.perf_counter() - start) * 1000.0
+            return samples
+
+        future = self._worker.submit(job)
+        future.latency_ms = lambda: timing["ms"]
+        return future
+
+    def commit(self, samples: np.ndarray, latency_ms: float = float("nan")) -> np.ndarray:
+        """Make samples[0] the executed window (the next call's condition); returns it (W, A).
+
+        `samples`: (N, W, A) from `submit` or `sample`; all are kept in `last_samples`."""
+        samples = np.asarray(samples, dtype=np.float32)
+        self._check_window(samples[0])
+        self.last_latency_ms = float(latency_ms)
+        self.last_samples = samples
+        self.last_window = samples[0]
+        self.prev_window = samples[0]
+        self.calls += 1
+        return samples[0]
+
+    def close(self) -> None:
+        """Stop `submit`'s worker thread (after a pending call finishes)."""
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
 
     def plan(
         self,
@@ -146,15 +212,8 @@ class WindowExecutor:
         With num_samples > 1 the first sample is executed and all are kept in `last_samples`
         for display."""
         start = time.perf_counter()
-        samples = self.sample(
-            obs, num_samples=max(1, num_samples), denoising_steps=denoising_steps
-        )
-        self.last_latency_ms = (time.perf_counter() - start) * 1000.0
-        self.last_samples = samples
-        self.last_window = samples[0]
-        self.prev_window = samples[0]
-        self.calls += 1
-        return samples[0]
+        samples = self.sample(obs, num_samples=max(1, num_samples), denoising_steps=denoising_steps)
+        return self.commit(samples, (time.perf_counter() - start) * 1000.0)
 
     def act(
         self,
