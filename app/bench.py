@@ -1,198 +1,318 @@
-"""`diffcontrol bench`: how fast the policies and the simulation run on this machine.
+"""`diffcontrol bench`: how fast the shipped policies and the simulation run on this machine.
 
-Policy rows: the latency of one policy call (one window, or a batch of windows for the same
-observation as the web app's overlay draws) for Diffusion Policy and Diff-Control at the
-network sizes the tasks use, with DDIM (10 steps) and DDPM (the full schedule); the median
-over repeated calls after a warm-up. Weights are freshly initialised: latency does not depend
-on their values. Simulation rows come from `app.bench_sim` when the scenes are installed.
+Policy rows time one `sample` call of each shipped checkpoint of a task (built from its own
+config.json) on two paths in the same process, interleaved call by call: eager (the policy's
+own `sample`) and fast (`policy.fast.make_fast`). For each method and each number of samples
+(1, and the demo's 8 and 32) a row gives the median wall time and CPU time of the call, the
+FLOPs of the window (torch's FlopCounterMode on the eager call: matrix products and
+convolutions) and the GFLOP/s achieved. Beside them, measured in the same run with the same
+threads: the machine's 1024 x 1024 float32 matrix-multiply rate, the load average before and
+after, the first-call cost of each path (the fast path's export or cache load, then its first
+call), the Diff-Control / Diffusion Policy ratio and the fast / eager ratio. `--load N` also
+measures the DDIM rows again with N busy processes beside the bench (bounded in time, stopped
+by the bench) and prints loaded / quiet. Simulation rows come from `app.bench_sim`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
 import platform
 import time
-from functools import partial
 
-SIZES = ("cosine", "duck")
+BATCHES = (1, 8, 32)
+ORDER = ("diffusion_policy", "diff_control", "image_bc", "bcz_lstm", "modattn")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="duck", help="task whose shipped checkpoints are timed")
     p.add_argument("--repeats", type=int, default=15, help="timed calls per row (median taken)")
     p.add_argument(
-        "--quick", action="store_true", help="fewer repeats and no DDPM rows (for tests)"
+        "--quick", action="store_true", help="3 repeats, batch 1 only, no simulation (for tests)"
+    )
+    p.add_argument("--ddpm", action="store_true", help="also time DDPM (full schedule), batch 1")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch/onnxruntime threads (default: policy.fast.set_inference_threads: "
+        "$DIFFCONTROL_THREADS or 1)",
+    )
+    p.add_argument(
+        "--load",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also time the DDIM rows with N busy processes beside the bench",
     )
     p.add_argument("--no-sim", action="store_true", help="skip the simulation rows")
-    p.add_argument("--device", default="cpu")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
 
-def policy_rows(device: str, repeats: int, quick: bool) -> list[dict]:
-    import torch
-
-    from app.datasets import cosine_config
-    from app.presets import method_options
-    from policy.diff_control import DiffControlPolicy
-    from policy.registry import build_policy
-
-    rows = []
-    for size in SIZES:
-        base_cfg = (
-            cosine_config("diffusion_policy")
-            if size == "cosine"
-            else _robot_config(size, method_options)
-        )
-        base = build_policy(base_cfg)
-        policies = {"diffusion_policy": base, "diff_control": DiffControlPolicy.from_base(base)}
-        samplers = (
-            [("ddim", 10)] if quick else [("ddim", 10), ("ddpm", base.options.num_train_timesteps)]
-        )
-        for method, policy in policies.items():
-            policy.to(device).eval()
-            obs = _obs(base_cfg, device)
-            prev = torch.zeros(1, base_cfg.window, base_cfg.action_dim, device=device)
-            for sampler, steps in samplers:
-                for batch in (1, 10):
-                    n = max(3, repeats // (4 if sampler == "ddpm" else 1))
-                    call = partial(
-                        policy.sample,
-                        obs,
-                        num_samples=batch,
-                        prev_action=prev,
-                        sampler=sampler,
-                        steps=steps,
-                    )
-                    rows.append(
-                        {
-                            "method": method,
-                            "size": size,
-                            "sampler": sampler,
-                            "steps": steps,
-                            "batch": batch,
-                            "ms_median": _median_ms(call, n, device),
-                            "repeats": n,
-                        }
-                    )
-        rows += _bid_rows(base, base_cfg, device, repeats)
-    return rows
+# ---- measurement helpers ----------------------------------------------------------------
 
 
-def _bid_rows(base, base_cfg, device: str, repeats: int) -> list[dict]:
-    """BID's latency per window (DDIM-10): N candidates in one batched call, with and
-    without the weak model's N samples for forward contrast."""
-    import torch
-
-    from policy.bid import BidOptions, BidPolicy
-    from policy.registry import build_policy
-
-    obs = _obs(base_cfg, device)
-    prev = torch.zeros(1, base_cfg.window, base_cfg.action_dim, device=device)
-    rows = []
-    for weak in (None, build_policy(base_cfg)):
-        options = BidOptions(forward_contrast=weak is not None)
-        policy = BidPolicy(base, weak, options).to(device).eval()
-        call = partial(policy.sample, obs, prev_action=prev, sampler="ddim", steps=10)
-        rows.append(
-            {
-                "method": "bid",
-                "size": base_cfg.task,
-                "sampler": "ddim",
-                "steps": 10,
-                "batch": 1,
-                "candidates": options.candidates,
-                "weak_model": weak is not None,
-                "ms_median": _median_ms(call, repeats, device),
-                "repeats": repeats,
-            }
-        )
-    return rows
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
 
 
-def _median_ms(call, repeats: int, device: str) -> float:
-    """Median wall time of `call()` in ms over `repeats` runs after one warm-up."""
+def _timed(call) -> tuple[float, float]:
+    """(wall ms, CPU ms of this thread) of one call."""
+    wall, cpu = time.perf_counter(), time.thread_time()
+    call()
+    return (time.perf_counter() - wall) * 1000.0, (time.thread_time() - cpu) * 1000.0
+
+
+def interleaved(calls: dict[str, object], repeats: int) -> dict[str, dict[str, float]]:
+    """Median wall and CPU ms of each call, the calls alternating within every repeat so a
+    change of load hits all of them alike. One untimed call each first."""
+    import numpy as np
+
+    for call in calls.values():
+        call()
+    wall = {k: [] for k in calls}
+    cpu = {k: [] for k in calls}
+    for _ in range(repeats):
+        for key, call in calls.items():
+            w, c = _timed(call)
+            wall[key].append(w)
+            cpu[key].append(c)
+    return {
+        k: {"ms": round(float(np.median(wall[k])), 3), "cpu_ms": round(float(np.median(cpu[k])), 3)}
+        for k in calls
+    }
+
+
+def sgemm_gflops(repeats: int = 7) -> float:
+    """The machine's float32 1024 x 1024 matrix-multiply rate with torch's current threads."""
     import numpy as np
     import torch
 
-    def timed() -> float:
-        start = time.perf_counter()
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    torch.mm(a, b)
+    times = [_timed(lambda: torch.mm(a, b))[0] for _ in range(repeats)]
+    return round(2 * 1024**3 / (float(np.median(times)) / 1000.0) / 1e9, 1)
+
+
+def window_flops(call) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
         call()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        return (time.perf_counter() - start) * 1000
-
-    timed()
-    return round(float(np.median([timed() for _ in range(repeats)])), 2)
+    return int(counter.get_total_flops())
 
 
-def _robot_config(task, method_options):
-    from policy.config import PolicyConfig
+def _busy(deadline: float) -> None:
+    """A load-generator process: single-threaded matrix products until `deadline`."""
+    import numpy as np
 
-    try:
-        from scenes import task_config
-
-        tc = task_config(task)
-        window, horizon = tc.window, tc.execution_horizon
-    except ImportError:
-        window, horizon = 24, 12
-    return PolicyConfig(
-        method="diffusion_policy",
-        task=task,
-        action_dim=7,
-        window=window,
-        execution_horizon=horizon,
-        state_dim=7,
-        image_size=96,
-        lang_dim=384,
-        method_options=method_options(task, "diffusion_policy"),
-    )
+    os.environ["OMP_NUM_THREADS"] = "1"
+    a = np.random.rand(256, 256)
+    while time.time() < deadline:
+        a = (a @ a) / 256.0
 
 
-def _obs(cfg, device):
+class LoadGenerator:
+    """N busy processes; each stops by itself at the deadline even if the bench dies."""
+
+    def __init__(self, processes: int, seconds: float) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        deadline = time.time() + seconds
+        self.procs = [
+            ctx.Process(target=_busy, args=(deadline,), daemon=True) for _ in range(processes)
+        ]
+
+    def __enter__(self) -> LoadGenerator:
+        for p in self.procs:
+            p.start()
+        time.sleep(1.0)  # let them start spinning before anything is timed
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            p.terminate()
+        for p in self.procs:
+            p.join(timeout=5)
+
+
+# ---- the policy rows -------------------------------------------------------------------
+
+
+def _obs(cfg):
     import torch
 
+    g = torch.Generator().manual_seed(0)
     obs = {}
     if cfg.state_dim:
-        obs["state"] = torch.zeros(1, cfg.state_dim, device=device)
+        obs["state"] = torch.rand(1, cfg.state_dim, generator=g)
     if cfg.image_size:
-        obs["image"] = torch.rand(1, 3, cfg.image_size, cfg.image_size, device=device)
+        obs["image"] = torch.rand(1, 3, cfg.image_size, cfg.image_size, generator=g)
     if cfg.lang_dim:
-        obs["lang"] = torch.zeros(1, cfg.lang_dim, device=device)
+        obs["lang"] = 0.1 * torch.randn(1, cfg.lang_dim, generator=g)
     return obs
+
+
+def load_policies(task: str) -> dict[str, object]:
+    """method -> the shipped policy of `task`, in ORDER; methods without a checkpoint are left
+    out."""
+    from app.checkpoints import available_methods, checkpoint_dir
+    from policy.checkpoint import load_checkpoint
+
+    usable = {m for m, why in available_methods(task).items() if why is None}
+    return {m: load_checkpoint(checkpoint_dir(task, m)) for m in ORDER if m in usable}
+
+
+def first_calls(policies: dict, obs: dict) -> tuple[dict, list[dict]]:
+    """Build each method's fast sampler, timing the build and both paths' first call."""
+    import torch
+
+    from policy.fast import default_cache_dir, make_fast, sampler_backend
+
+    cache = default_cache_dir()
+    fast, rows = {}, []
+    for method, policy in policies.items():
+        before = set(cache.glob("*.onnx")) if cache.exists() else set()
+        start = time.perf_counter()
+        fast[method] = make_fast(policy)
+        build_s = time.perf_counter() - start
+        exported = len(set(cache.glob("*.onnx")) - before) if cache.exists() else 0
+        prev = policy.sample(obs)[:, 0] if policy.uses_history else None
+        with torch.no_grad():
+            eager_ms = _timed(lambda p=policy, h=prev: p.sample(obs, 1, h))[0]
+            fast_ms = _timed(lambda s=fast[method], h=prev: s.sample(obs, 1, h))[0]
+        rows.append(
+            {
+                "method": method,
+                "backend": sampler_backend(fast[method]),
+                "fast_build_s": round(build_s, 2),
+                "graphs_exported": exported,
+                "fast_first_ms": round(fast_ms, 2),
+                "eager_first_ms": round(eager_ms, 2),
+            }
+        )
+    return fast, rows
+
+
+def policy_rows(policies, fast, obs, batches, repeats, sampler, steps, phase) -> list[dict]:
+    import torch
+
+    from policy.fast import sampler_backend
+
+    rows = []
+    for method, policy in policies.items():
+        prev = None
+        if policy.uses_history:
+            prev = policy.sample(obs)[:, 0]
+        kwargs = {"sampler": sampler, "steps": steps} if policy.stochastic else {}
+        for n in batches:
+
+            def eager(p=policy, n=n, h=prev, kw=kwargs):
+                with torch.no_grad():
+                    return p.sample(obs, n, h, **kw)
+
+            def quick(s=fast[method], n=n, h=prev, kw=kwargs):
+                return s.sample(obs, n, h, **kw)
+
+            flops = window_flops(eager)
+            times = interleaved({"eager": eager, "fast": quick}, repeats)
+            for path, t in times.items():
+                rows.append(
+                    {
+                        "method": method,
+                        "sampler": sampler if policy.stochastic else "-",
+                        "steps": steps if policy.stochastic else 0,
+                        "batch": n,
+                        "path": path,
+                        "backend": "eager" if path == "eager" else sampler_backend(fast[method]),
+                        "ms_median": t["ms"],
+                        "cpu_ms_median": t["cpu_ms"],
+                        "mflop": round(flops / 1e6, 1),
+                        "gflops": round(flops / (t["ms"] / 1000.0) / 1e9, 2),
+                        "repeats": repeats,
+                        "phase": phase,
+                        "load": _load(),
+                    }
+                )
+    return rows
+
+
+def _pick(rows, method, path, batch=1, phase="quiet", sampler="ddim"):
+    for r in rows:
+        if (r["method"], r["path"], r["batch"], r["phase"]) == (method, path, batch, phase) and (
+            r["sampler"] in (sampler, "-")
+        ):
+            return r
+    return None
+
+
+def summary(rows: list[dict], load: int) -> dict:
+    """The ratios the issue's targets are stated in (DDIM rows, batch 1)."""
+    out: dict = {"diff_control_over_diffusion_policy": {}, "fast_over_eager": {}}
+    for path in ("eager", "fast"):
+        dp, dc = _pick(rows, "diffusion_policy", path), _pick(rows, "diff_control", path)
+        if dp and dc:
+            out["diff_control_over_diffusion_policy"][path] = round(
+                dc["ms_median"] / dp["ms_median"], 3
+            )
+    for method in ORDER:
+        e, f = _pick(rows, method, "eager"), _pick(rows, method, "fast")
+        if e and f:
+            out["fast_over_eager"][method] = round(f["ms_median"] / e["ms_median"], 3)
+    if load:
+        phase = f"load{load}"
+        out[f"{phase}_over_quiet"] = {}
+        for method in ORDER:
+            for path in ("eager", "fast"):
+                q, loaded = _pick(rows, method, path), _pick(rows, method, path, phase=phase)
+                if q and loaded:
+                    out[f"{phase}_over_quiet"][f"{method}/{path}"] = round(
+                        loaded["ms_median"] / q["ms_median"], 2
+                    )
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
     from app.cli import CliError
-    from policy.train import resolve_device
+    from policy.fast import set_inference_threads
 
     if args.repeats < 1:
         raise CliError("--repeats should be at least 1.")
-    resolve_device(args.device)
+    if args.load < 0:
+        raise CliError("--load should be 0 or more processes.")
+    threads = set_inference_threads(args.threads)
     repeats = 3 if args.quick else args.repeats
-    rows = policy_rows(args.device, repeats, args.quick)
-    ratio = {}
-    for size in SIZES:
-        dp = next(
-            r
-            for r in rows
-            if r["size"] == size
-            and r["method"] == "diffusion_policy"
-            and r["sampler"] == "ddim"
-            and r["batch"] == 1
+    batches = (1,) if args.quick else BATCHES
+    load_before = _load()
+    policies = load_policies(args.task)
+    if not policies:
+        raise CliError(f"No shipped checkpoint loads for task {args.task!r}.")
+    some = next(iter(policies.values()))
+    obs = _obs(some.config)
+    gemm = sgemm_gflops()
+    fast, first = first_calls(policies, obs)
+    diffusion = next((p for p in policies.values() if p.stochastic), None)
+    steps = diffusion.options.inference_steps if diffusion else 10
+    rows = policy_rows(policies, fast, obs, batches, repeats, "ddim", steps, "quiet")
+    if args.ddpm and diffusion is not None:
+        stochastic = {m: p for m, p in policies.items() if p.stochastic}
+        full = diffusion.options.num_train_timesteps
+        rows += policy_rows(
+            stochastic, fast, obs, (1,), max(3, repeats // 4), "ddpm", full, "quiet"
         )
-        dc = next(
-            r
-            for r in rows
-            if r["size"] == size
-            and r["method"] == "diff_control"
-            and r["sampler"] == "ddim"
-            and r["batch"] == 1
-        )
-        ratio[size] = round(dc["ms_median"] / dp["ms_median"], 3)
+    gemm_loaded = None
+    if args.load:
+        with LoadGenerator(args.load, seconds=1800):
+            gemm_loaded = sgemm_gflops()
+            rows += policy_rows(
+                policies, fast, obs, (1,), repeats, "ddim", steps, f"load{args.load}"
+            )
     sim_rows = []
-    if not args.no_sim:
+    if not (args.no_sim or args.quick):
         try:
             from app.bench_sim import simulation_rows
         except ImportError:
@@ -203,25 +323,54 @@ def run(args: argparse.Namespace) -> int:
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor(),
-            "torch_threads": torch.get_num_threads(),
-            "device": args.device,
+            "cpus": os.cpu_count(),
+            "torch": torch.__version__,
+            "threads": threads,
+            "sgemm_1024_gflops": gemm,
+            "sgemm_1024_gflops_loaded": gemm_loaded,
+            "load_before": load_before,
+            "load_after": _load(),
         },
+        "task": args.task,
+        "first_call": first,
         "rows": rows,
-        # DDIM-10, batch 1, at the arm tasks' size (the one that runs in the control loop)
-        "diff_control_over_diffusion_policy": ratio["duck"],
-        "diff_control_over_diffusion_policy_by_size": ratio,
+        **summary(rows, args.load),
         "simulation": sim_rows,
     }
-    if not args.json:
-        print(f"{'method':>18} {'size':>7} {'sampler':>7} {'steps':>5} {'batch':>5} {'ms':>9}")
-        for r in rows:
-            name = r["method"] + (" +weak" if r.get("weak_model") else "")
-            print(
-                f"{name:>18} {r['size']:>7} {r['sampler']:>7} {r['steps']:>5} {r['batch']:>5} {r['ms_median']:>9.2f}"
-            )
-        print(f"Diff-Control / Diffusion Policy (DDIM-10, batch 1): {ratio}")
-        for r in sim_rows:
-            print(f"{r['name']}: {r['value']} {r['unit']}")
-    else:
+    if args.json:
         print(json.dumps(result))
+    else:
+        print_table(result)
     return 0
+
+
+def print_table(result: dict) -> None:
+    m = result["machine"]
+    print(
+        f"{m['cpus']} CPUs, {m['threads']} thread(s), torch {m['torch']}; "
+        f"sgemm 1024: {m['sgemm_1024_gflops']} GFLOP/s; load {m['load_before']} -> {m['load_after']}"
+    )
+    print(f"\nfirst call ({result['task']}):")
+    for r in result["first_call"]:
+        print(
+            f"  {r['method']:>16}: fast ({r['backend']}) built in {r['fast_build_s']} s "
+            f"({r['graphs_exported']} graphs exported), first call {r['fast_first_ms']} ms; "
+            f"eager first call {r['eager_first_ms']} ms"
+        )
+    head = f"{'method':>16} {'sampler':>7} {'N':>3} {'path':>5} {'backend':>11} {'ms':>8} {'cpu ms':>8} {'MFLOP':>7} {'GFLOP/s':>7} {'phase':>6}  load"
+    print("\n" + head)
+    for r in result["rows"]:
+        print(
+            f"{r['method']:>16} {r['sampler']:>7} {r['batch']:>3} {r['path']:>5} {r['backend']:>11} "
+            f"{r['ms_median']:>8.2f} {r['cpu_ms_median']:>8.2f} {r['mflop']:>7.1f} {r['gflops']:>7.2f} "
+            f"{r['phase']:>6}  {r['load'][0]}"
+        )
+    print(
+        f"\nDiff-Control / Diffusion Policy (DDIM, N=1): {result['diff_control_over_diffusion_policy']}"
+    )
+    print(f"fast / eager (N=1): {result['fast_over_eager']}")
+    for key, value in result.items():
+        if key.endswith("_over_quiet"):
+            print(f"{key.replace('_', ' ')}: {value}")
+    for r in result["simulation"]:
+        print(f"{r['name']}: {r['value']} {r['unit']}")
