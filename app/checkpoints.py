@@ -58,8 +58,10 @@ def load_executor(
     device: str = "cpu",
     checkpoint: str | Path | None = None,
     seed: int | None = None,
+    fast: bool = False,
 ):
-    """A `policy.runner.WindowExecutor` for the shipped (or given) checkpoint.
+    """A `policy.runner.WindowExecutor` for the shipped (or given) checkpoint; `fast` samples
+    with `policy.fast.make_fast` (the same windows up to float rounding, see docs/bench.md).
 
     Raises policy.errors.CheckpointError with the reason when it cannot be loaded.
     """
@@ -76,4 +78,4 @@ def load_executor(
         policy = load_bid(path, weak, options, task=task, device=device)
     else:
         policy = load_checkpoint(path, method=method, task=task, device=device)
-    return WindowExecutor(policy, device=device, seed=seed)
+    return WindowExecutor(policy, device=device, seed=seed, fast=fast)

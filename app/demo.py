@@ -52,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
     if args.stream_hz < 0:
         raise CliError(f"--stream-hz should be 0 or more, got {args.stream_hz}")
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from policy.fast import set_inference_threads
+
+    set_inference_threads()  # 1 thread unless DIFFCONTROL_THREADS: see docs/bench.md
 
     from app.web.access import choose_port, is_loopback
     from app.web.policies import PolicyBook

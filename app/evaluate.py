@@ -81,6 +81,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.catalogue import EvalRequest, task
     from app.checkpoints import load_executor
+    from policy.fast import set_inference_threads
+
+    set_inference_threads()  # 1 thread unless DIFFCONTROL_THREADS: see docs/bench.md
 
     if args.old_steps is not None:
         raise CliError("--steps was renamed: use --denoising-steps N (denoising steps).")
