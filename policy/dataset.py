@@ -188,6 +188,8 @@ REQUIRED_KEYS = ("data/action", "meta/episode_ends")
 # Arrays whose chunks may legitimately be absent: zarr stores no chunk that holds only the
 # fill value (0), as a chunk of `occluded` flags of an unoccluded stretch does.
 MAY_BE_ALL_FILL = ("occluded",)
+# Arrays a real demonstration always changes (a task's target may stay put, e.g. the drum).
+MUST_VARY = ("action", "ee_pose", "image")
 
 
 def load_replay_buffer(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
@@ -274,17 +276,16 @@ def _is_constant(value: np.ndarray, block: int = 256) -> bool:
 def check_integrity(buf: dict, name: str = "The dataset") -> None:
     """Refuse a replay buffer whose contents cannot be real demonstrations.
 
-    Episode ends must increase from above 0; every array must change somewhere; in every
-    episode of two or more steps the commanded position (the action's first three channels,
-    x y z) must move. An all-zero action written by lost chunks fails all of these.
+    Episode ends must increase from above 0; actions, poses and images must change somewhere
+    (`MUST_VARY`); in every episode of two or more steps the commanded position (the action's
+    first three channels, x y z) must move. An all-zero action written by lost chunks fails
+    all of these.
     """
     ends = np.asarray(buf["episode_ends"])
     if len(ends) == 0 or ends[0] <= 0 or np.any(np.diff(ends) <= 0):
         raise DatasetError(f"{name}: meta/episode_ends is not increasing from above 0.")
-    for key, value in buf.items():
-        if key in ("episode_ends", "attrs", "instruction", "seed", *MAY_BE_ALL_FILL):
-            continue
-        if _is_constant(np.asarray(value)):
+    for key in MUST_VARY:
+        if key in buf and _is_constant(np.asarray(buf[key])):
             raise DatasetError(f"{name}: 'data/{key}' holds the same value in every row.")
     action = np.asarray(buf["action"], dtype=np.float64)
     if action.ndim != 2 or action.shape[1] < 3:

@@ -104,13 +104,16 @@ def replay_store(path, episodes=6, steps=40, chunk=64):
         chunks=(chunk, 8, 8, 3),
     )
     root.create_array("data/occluded", data=np.zeros(n, dtype=np.uint8), chunks=(chunk,))
+    # A target that stays put (one drum position) is fine too.
+    target = np.tile(np.float32([0.5, 0.0, 0.1]), (n, 1))
+    root.create_array("data/target_pos", data=target, chunks=(chunk, 3))
     ends = np.arange(1, episodes + 1, dtype=np.int64) * steps
     root.create_array("meta/episode_ends", data=ends)
     root.attrs["task"] = "duck"
     return path
 
 
-KEYS = ("image", "ee_pose", "occluded")
+KEYS = ("image", "ee_pose", "target_pos", "occluded")
 
 
 def test_a_whole_store_passes_the_integrity_checks(tmp_path):
