@@ -60,13 +60,6 @@ def choose_port(host: str, port: int) -> int:
     raise OSError(f"port {port} is busy and so is every port above it up to 65535")
 
 
-def port_is_free(host: str, port: int) -> bool:
-    try:
-        return choose_port(host, port) == port
-    except OSError:
-        return False
-
-
 class AccessGate:
     """Decides, for each HTTP request and websocket handshake, whether it may reach viser.
 
