@@ -203,3 +203,23 @@ def test_bid_loads_from_diffusion_policy_checkpoints_and_names_a_wrong_one(tmp_p
     assert windows.shape == (1, 1, W, 1)
     with pytest.raises(CheckpointError, match="diff_control"):
         load_bid(tmp_path / "late", tmp_path / "dc")
+
+
+def test_the_app_runs_bid_on_the_tasks_diffusion_policy_with_its_early_checkpoint_if_shipped(
+    tmp_path, monkeypatch
+):
+    from app.checkpoints import available_methods, load_executor
+    from policy.checkpoint import save_checkpoint
+
+    monkeypatch.setenv("DIFFCONTROL_ASSETS", str(tmp_path))
+    dp_dir = tmp_path / "checkpoints" / "cosine" / "diffusion_policy"
+    assert available_methods("cosine")["bid"] is not None  # no Diffusion Policy, no BID
+    save_checkpoint(dp_dir, tiny_policy(seed=1), training_steps=100)
+    assert available_methods("cosine")["bid"] is None
+    ex = load_executor("cosine", "bid")
+    assert ex.method == "bid" and ex.policy.weak is None
+    assert not ex.policy.options.forward_contrast  # nothing to contrast with
+    save_checkpoint(dp_dir / "early", tiny_policy(seed=2), training_steps=20)
+    ex = load_executor("cosine", "bid")
+    assert ex.policy.options.forward_contrast
+    assert ex.policy.weak.checkpoint_meta["training_steps"] == 20
