@@ -21,6 +21,7 @@ import multiprocessing
 import os
 import platform
 import time
+from pathlib import Path
 
 BATCHES = (1, 8, 32)
 ORDER = ("diffusion_policy", "diff_control", "image_bc", "bcz_lstm", "modattn")
@@ -46,6 +47,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=0,
         metavar="N",
         help="also time the DDIM rows with N busy processes beside the bench",
+    )
+    p.add_argument(
+        "--candidates",
+        action="store_true",
+        help="instead: time one denoising step through each way of running it (the "
+        "comparison the fast path was chosen by, docs/bench.md)",
+    )
+    p.add_argument(
+        "--inductor",
+        action="store_true",
+        help="with --candidates, also torch.compile (minutes of compilation)",
     )
     p.add_argument("--no-sim", action="store_true", help="skip the simulation rows")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -286,6 +298,20 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--load should be 0 or more processes.")
     threads = set_inference_threads(args.threads)
     repeats = 3 if args.quick else args.repeats
+    if args.candidates:
+        load_before = _load()
+        rows = candidate_rows(args.task, repeats, args.inductor)
+        result = {"threads": threads, "load_before": load_before, "candidates": rows}
+        if args.json:
+            print(json.dumps(result))
+        else:
+            print(f"one denoising step, N=1, {threads} thread(s), load {load_before}")
+            for r in rows:
+                print(
+                    f"{r['method']:>16}  {r['candidate']:<58} {r['ms_median']:>8.3f} ms "
+                    f"{r['cpu_ms_median']:>8.3f} cpu ms  load {r['load'][0]}"
+                )
+        return 0
     batches = (1,) if args.quick else BATCHES
     load_before = _load()
     policies = load_policies(args.task)
@@ -374,3 +400,82 @@ def print_table(result: dict) -> None:
             print(f"{key.replace('_', ' ')}: {value}")
     for r in result["simulation"]:
         print(f"{r['name']}: {r['value']} {r['unit']}")
+
+
+# ---- the comparison the fast path was chosen by ------------------------------------------
+
+
+def candidate_rows(task: str, repeats: int, inductor: bool) -> list[dict]:
+    """One denoising step (N=1) of the shipped Diffusion Policy and Diff-Control through each
+    way of running it, interleaved: the eager `predict_noise`, the restructured network in
+    eager torch (transition model stacked or separate), TorchScript (trace, freeze,
+    optimize_for_inference), onnxruntime, and (with `inductor`) torch.compile."""
+    import tempfile
+    import warnings
+
+    import torch
+
+    from policy.fast import LeanDenoiser, LeanStep, _OrtModule, onnxruntime_available
+
+    policies = load_policies(task)
+    obs = _obs(next(iter(policies.values())).config)
+    rows = []
+    for method in ("diffusion_policy", "diff_control"):
+        if method not in policies:
+            continue
+        policy = policies[method]
+        cfg = policy.config
+        w, a = cfg.window, cfg.action_dim
+        transition = policy.transition if policy.uses_history else None
+        with torch.no_grad():
+            feature = policy.encode_obs(obs)
+            x = torch.randn(1, w, a)
+            prev = torch.zeros(1, w, a) if transition is not None else None
+            t = torch.full((1,), policy.options.num_train_timesteps // 2)
+            calls = {
+                "eager predict_noise": lambda p=policy, z=(x, t, feature, prev): p.predict_noise(*z)
+            }
+            coef, noise = torch.tensor([1.0, 0.1, 0.9, 0.0, 0.3, 0.0]), torch.zeros(1, w, a)
+            variants = (
+                {"stacked": True, "separate": False} if transition is not None else {"": True}
+            )
+            tmp = tempfile.mkdtemp(prefix="diffcontrol-candidates-")
+            for label, stack in variants.items():
+                net = LeanDenoiser(policy.unet, w, a, transition, stack=stack).eval()
+                step = LeanStep(net).eval()
+                film = net.film_table(t, feature)[0].contiguous()
+                ctrl = net.control_input(prev) if transition is not None else None
+                args = (x, film, coef, noise) + ((ctrl,) if ctrl is not None else ())
+                tag = f" ({label})" if label else ""
+                calls[f"restructured, eager torch{tag}"] = lambda s=step, z=args: s(*z)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    traced = torch.jit.optimize_for_inference(
+                        torch.jit.freeze(torch.jit.trace(step, args))
+                    )
+                calls[f"restructured, TorchScript{tag}"] = lambda s=traced, z=args: s(*z)
+                if onnxruntime_available():
+                    names = ["x", "film", "coef", "noise", "control"][: len(args)]
+                    path = Path(tmp) / f"{method}-{label or 'base'}.onnx"
+                    ort_step = _OrtModule(step, args, names, path, torch.get_num_threads())
+                    calls[f"restructured, onnxruntime{tag}"] = lambda s=ort_step, z=args: s(*z)
+                if inductor:
+                    start = time.perf_counter()
+                    compiled = torch.compile(step, fullgraph=True, dynamic=False)
+                    compiled(*args)
+                    compile_s = time.perf_counter() - start
+                    key = f"restructured, torch.compile{tag} (compiled in {compile_s:.0f} s)"
+                    calls[key] = lambda s=compiled, z=args: s(*z)
+            flops = window_flops(calls["eager predict_noise"])
+            for name, tm in interleaved(calls, repeats).items():
+                rows.append(
+                    {
+                        "method": method,
+                        "candidate": name,
+                        "ms_median": tm["ms"],
+                        "cpu_ms_median": tm["cpu_ms"],
+                        "mflop": round(flops / 1e6, 2),
+                        "load": _load(),
+                    }
+                )
+    return rows
