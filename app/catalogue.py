@@ -205,6 +205,8 @@ class TaskInfo:
         in_table: it is a column of Table II (`diffcontrol reproduce`).
         experiments: what `diffcontrol reproduce` runs on it: "eval" (Table II), "occlusion"
             (`--occlude`), "move_duck" (`--move-duck`), "sampling" (the drum's Fig. 8).
+        dataset: `dataset(task, method, data, episodes, seed) -> (PolicyConfig,
+            WindowDataset)`, the training windows (`app.datasets`).
         evaluate: `evaluate(task_info, executor, EvalRequest) -> metrics dict`.
         check_request: raises `ValueError` with a sentence if the request does not apply.
     """
@@ -215,6 +217,7 @@ class TaskInfo:
     simulated: bool
     movable_duck: bool
     in_table: bool
+    dataset: Callable[..., tuple]
     evaluate: Callable[[TaskInfo, Any, EvalRequest], dict]
     check_request: Callable[[TaskInfo, EvalRequest], None]
     experiments: tuple[str, ...] = ()
@@ -243,12 +246,18 @@ class TaskInfo:
 
         return scenes.expert(env)
 
-    def policy_config(self, method: str, **data):
-        """The `PolicyConfig` a (task, method) is trained with; robot tasks read the sizes
-        from their dataset (`app.datasets`)."""
-        from app import datasets
 
-        return datasets.policy_config(self.name, method, **data)
+
+def _robot_dataset(*args) -> tuple:
+    from app.datasets import robot_dataset
+
+    return robot_dataset(*args)
+
+
+def _cosine_dataset(*args) -> tuple:
+    from app.datasets import cosine_dataset
+
+    return cosine_dataset(*args)
 
 
 def _check_robot(info: TaskInfo, req: EvalRequest) -> None:
@@ -288,6 +297,7 @@ _TASKS = (
         simulated=True,
         movable_duck=True,
         in_table=True,
+        dataset=_robot_dataset,
         evaluate=_evaluate_robot,
         check_request=_check_robot,
         experiments=("eval", "occlusion", "move_duck"),
@@ -299,6 +309,7 @@ _TASKS = (
         simulated=True,
         movable_duck=False,
         in_table=True,
+        dataset=_robot_dataset,
         evaluate=_evaluate_robot,
         check_request=_check_robot,
         experiments=("eval", "sampling"),
@@ -310,6 +321,7 @@ _TASKS = (
         simulated=False,
         movable_duck=False,
         in_table=False,
+        dataset=_cosine_dataset,
         evaluate=_evaluate_cosine,
         check_request=_check_cosine,
     ),

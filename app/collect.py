@@ -17,7 +17,11 @@ from app.cli import seed_type
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", required=True, choices=("duck", "drum"), help="which task")
+    from app.catalogue import task_names
+
+    parser.add_argument(
+        "--task", required=True, choices=task_names(simulated=True), help="which task"
+    )
     parser.add_argument(
         "--episodes",
         type=int,

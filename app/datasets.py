@@ -1,8 +1,13 @@
-"""Policy configs and training windows for each task: where scenes' data meets the policy."""
+"""Policy configs and training windows for each task: where scenes' data meets the policy.
+
+`build_dataset` asks the task's catalogue entry (`app.catalogue.TaskInfo.dataset`): the cosine
+toy generates its trajectories (`cosine_dataset`), the robot tasks read a zarr replay buffer
+from `diffcontrol collect` (`robot_dataset`). The method's settings come from its preset row.
+"""
 
 from __future__ import annotations
 
-from app.presets import VISION_WIDTH, method_options
+from app.presets import preset
 from policy.config import PolicyConfig
 from policy.dataset import WindowDataset, load_replay_buffer
 
@@ -18,7 +23,8 @@ def cosine_config(method: str) -> PolicyConfig:
         window=toy.window,
         execution_horizon=toy.execution_horizon,
         state_dim=1,
-        method_options=method_options("cosine", method),
+        vision_width=preset("cosine", method).vision_width,
+        method_options=preset("cosine", method).options,
     )
 
 
@@ -26,24 +32,34 @@ def build_dataset(
     task: str, method: str, data: str | None, episodes: int = 200, seed: int = 0
 ) -> tuple[PolicyConfig, WindowDataset]:
     """The policy config for (task, method) and the training windows."""
-    if task == "cosine":
-        from scenes import cosine
+    from app.catalogue import task as task_info
 
-        config = cosine_config(method)
-        arrays = cosine.episodes(episodes, seed=seed)
-        dataset = WindowDataset(
-            arrays["action"],
-            arrays["episode_ends"],
-            config.window,
-            config.execution_horizon,
-            state=arrays["state"],
-            full_windows_only=True,
-        )
-        return config, dataset
-    return robot_dataset(task, method, data)
+    return task_info(task).dataset(task, method, data, episodes, seed)
 
 
-def robot_dataset(task: str, method: str, data: str) -> tuple[PolicyConfig, WindowDataset]:
+def cosine_dataset(
+    task: str, method: str, data: str | None, episodes: int, seed: int
+) -> tuple[PolicyConfig, WindowDataset]:
+    """`episodes` generated cosine trajectories (`data` is not used)."""
+    from scenes import cosine
+
+    config = cosine_config(method)
+    arrays = cosine.episodes(episodes, seed=seed)
+    dataset = WindowDataset(
+        arrays["action"],
+        arrays["episode_ends"],
+        config.window,
+        config.execution_horizon,
+        state=arrays["state"],
+        full_windows_only=True,
+    )
+    return config, dataset
+
+
+def robot_dataset(
+    task: str, method: str, data: str, episodes: int | None = None, seed: int = 0
+) -> tuple[PolicyConfig, WindowDataset]:
+    """The windows of a `diffcontrol collect` dataset (`episodes`, `seed` are not used)."""
     import numpy as np
 
     from policy.errors import DatasetError
@@ -70,8 +86,8 @@ def robot_dataset(task: str, method: str, data: str) -> tuple[PolicyConfig, Wind
         image_size=image_size,
         lang_dim=int(lang.shape[1]),
         embedding_model=EMBEDDING_MODEL,
-        vision_width=VISION_WIDTH,
-        method_options=method_options(task, method),
+        vision_width=preset(task, method).vision_width,
+        method_options=preset(task, method).options,
     )
     dataset = WindowDataset(
         buf["action"],
@@ -84,7 +100,7 @@ def robot_dataset(task: str, method: str, data: str) -> tuple[PolicyConfig, Wind
         target_pos=buf["target_pos"],
         ee_pos=np.asarray(buf["ee_pose"])[:, :3],
         occluded=buf.get("occluded"),
-        augment=_occlusion_augment(task, buf),
+        augment=_occlusion_augment(preset(task, method).occlusion_swap, buf),
     )
     return config, dataset
 
@@ -95,12 +111,10 @@ def _has_occluded(data: str) -> bool:
     return "data/occluded" in zarr.open_group(str(data), mode="r")
 
 
-def _occlusion_augment(task: str, buf: dict):
-    """The blocked-view swap of `app.presets.OCCLUSION_SWAP`, or None (see policy/augment.py)."""
-    from app.presets import OCCLUSION_SWAP
+def _occlusion_augment(prob: float, buf: dict):
+    """The preset's blocked-view swap, or None (see policy/augment.py)."""
     from policy.augment import OcclusionAugment, blocked_frames
 
-    prob = OCCLUSION_SWAP.get(task, 0.0)
     if prob <= 0 or "occluded" not in buf:
         return None
     frames = blocked_frames(buf["image"], buf["occluded"])

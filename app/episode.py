@@ -244,6 +244,25 @@ class ExpertDriver:
         return Plan(actions=action[None], step=step)
 
 
+class ReplayDriver:
+    """Recorded actions played open loop, one per step; past the end the last one is held."""
+
+    name = "replay"
+    reads_image = False
+    reads_language = False
+
+    def __init__(self, actions: np.ndarray) -> None:
+        self.actions = np.asarray(actions, dtype=np.float64)
+        if self.actions.ndim != 2 or len(self.actions) == 0:
+            raise ValueError(f"ReplayDriver needs (T, A) actions. Got {self.actions.shape}.")
+
+    def reset(self, env, seed: int) -> None:
+        pass
+
+    def plan(self, env_obs: dict, info: dict, lang: np.ndarray | None, step: int) -> Plan:
+        return Plan(actions=self.actions[min(step, len(self.actions) - 1)][None], step=step)
+
+
 # ---- the episode -----------------------------------------------------------------------------
 
 

@@ -9,16 +9,18 @@ from __future__ import annotations
 
 import argparse
 
+from app.catalogue import method_names, task, task_names
 from app.cli import CliError, seed_type
-
-TASKS = ("cosine", "duck", "drum")
-METHODS = ("diff_control", "diffusion_policy", "image_bc", "modattn", "bcz_lstm")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, choices=TASKS)
-    p.add_argument("--method", required=True, choices=METHODS)
-    p.add_argument("--data", help="zarr dataset from `diffcontrol collect` (not used for cosine)")
+    p.add_argument("--task", required=True, choices=task_names())
+    p.add_argument("--method", required=True, choices=method_names())
+    p.add_argument(
+        "--data",
+        help="zarr dataset from `diffcontrol collect` (simulated tasks; the cosine toy "
+        "generates its own)",
+    )
     p.add_argument("--out", required=True, help="checkpoint directory to write (and resume)")
     p.add_argument(
         "--base",
@@ -53,12 +55,17 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from app.datasets import build_dataset
+    from app.presets import preset
     from policy.checkpoint import load_checkpoint
     from policy.diff_control import DiffControlPolicy
     from policy.registry import build_policy
     from policy.train import distributed_context, resolve_device, seed_everything, train
 
-    if args.task != "cosine" and not args.data:
+    try:
+        preset(args.task, args.method)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if task(args.task).simulated and not args.data:
         raise CliError(
             f"--data is required for task {args.task!r} (make one with `diffcontrol collect`)."
         )
@@ -94,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         if args.base:
             base = load_checkpoint(args.base, method="diffusion_policy", task=args.task)
         else:
-            base_cfg = type(config).from_dict({**config.to_dict(), "method": "diffusion_policy"})
+            base_cfg = config.for_method("diffusion_policy")
             base = fit(build_policy(base_cfg))
             _say(rank, f"stage 1/2: base diffusion policy -> {out / 'base'}")
             train(

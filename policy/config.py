@@ -2,13 +2,16 @@
 
 A `PolicyConfig` describes the observation and action spaces, the window the policy predicts
 and how much of it is executed. Method-specific settings (network widths, diffusion schedule,
-...) live in `method_options` and are parsed by the method's own dataclass, so one JSON file
+...) live in `method_options`, an instance of the method's own options dataclass
+(`policy.registry.MethodSpec.options_class`): a dict given there (from a checkpoint's JSON) is
+parsed into it once, here, and `to_dict` writes it back as plain JSON values, so one JSON file
 describes any checkpoint.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,7 +41,9 @@ class PolicyConfig:
         embedding_model: name of the frozen text encoder that made the embeddings.
         vision_width: channels of the first ResNet stage (64 is ResNet-18; smaller trains
             faster on a CPU).
-        method_options: settings read by the method's own config dataclass.
+        image_features: size of the image feature the observation encoder passes on.
+        lang_features: size the instruction's embedding is projected to.
+        method_options: the method's options dataclass (a dict of its fields is parsed).
     """
 
     method: str
@@ -51,7 +56,9 @@ class PolicyConfig:
     lang_dim: int | None = None
     embedding_model: str | None = None
     vision_width: int = 32
-    method_options: dict[str, Any] = field(default_factory=dict)
+    image_features: int = 64
+    lang_features: int = 32
+    method_options: Any = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -79,9 +86,23 @@ class PolicyConfig:
             raise ConfigError(
                 "A policy needs an observation: set state_dim, image_size or lang_dim."
             )
+        for name in ("vision_width", "image_features", "lang_features"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"`{name}` should be a positive integer. Got {name}={value!r}.")
+        self.method_options = parse_options(self.method, self.method_options)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Plain JSON values (nested options dataclasses become dicts, tuples lists)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def for_method(self, method: str) -> PolicyConfig:
+        """The same config for another method, keeping the options that method also has
+        (Diff-Control's base is its `diffusion_policy`)."""
+        data = self.to_dict()
+        known = {f.name for f in dataclasses.fields(_options_class(method))}
+        data["method_options"] = {k: v for k, v in data["method_options"].items() if k in known}
+        return PolicyConfig.from_dict({**data, "method": method})
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
@@ -92,8 +113,32 @@ class PolicyConfig:
         return cls(**data)
 
 
-def options_from_dict(cls: type, data: dict[str, Any], method: str) -> Any:
-    """Build a method's options dataclass from `method_options`, rejecting unknown keys."""
+def _options_class(method: str) -> type:
+    # Imported here: the registry imports every method, and every method imports this module.
+    from policy.registry import method_spec
+
+    return method_spec(method).options_class
+
+
+def parse_options(method: str, data: Any) -> Any:
+    """`data` (a dict, or an options dataclass) as `method`'s options dataclass."""
+    cls = _options_class(method)
+    if type(data) is cls:
+        return data
+    if dataclasses.is_dataclass(data):
+        data = dataclasses.asdict(data)
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"`method_options` should be a {cls.__name__} or a dict of its fields. Got {data!r}."
+        )
+    return options_from_dict(cls, data, method)
+
+
+def options_from_dict(cls: type, data: Any, method: str) -> Any:
+    """Build an options dataclass from a dict of its fields, rejecting unknown keys (an
+    instance of `cls` is returned as it is)."""
+    if type(data) is cls:
+        return data
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - known)
     if unknown:

@@ -89,9 +89,6 @@ class DiffControlPolicy(DiffusionPolicy):
         for name, param in self.named_parameters():
             param.requires_grad_(name.startswith("transition."))
 
-    def base_parameters(self) -> list[torch.nn.Parameter]:
-        return [p for n, p in self.named_parameters() if not n.startswith("transition.")]
-
     def trainable_parameters(self) -> list[torch.nn.Parameter]:
         return list(self.transition.parameters())
 

@@ -29,21 +29,21 @@ class DiffusionOptions:
     """Settings of the diffusion methods (`method_options` of their config).
 
     Attributes:
-        unet: `policy.unet.UNetOptions` fields (down_dims, kernel_size, n_groups, ...).
+        unet: the U-Net's shape, `policy.unet.UNetOptions` (a dict of its fields is parsed).
         num_train_timesteps: length of the DDPM noise schedule (squaredcos_cap_v2).
         sampler: "ddim" (fast, deterministic given the start noise) or "ddpm".
         inference_steps: denoising steps at inference for DDIM; DDPM uses the full schedule
             unless this is smaller.
-        ema_power: EMA warm-up power (the original code used 0.75).
     """
 
-    unet: dict = field(default_factory=dict)
+    unet: UNetOptions = field(default_factory=UNetOptions)
     num_train_timesteps: int = 100
     sampler: str = "ddim"
     inference_steps: int = 10
-    ema_power: float = 0.75
 
     def __post_init__(self) -> None:
+        if isinstance(self.unet, dict):
+            self.unet = options_from_dict(UNetOptions, self.unet, "unet")
         if self.sampler not in SAMPLERS:
             raise ConfigError(
                 f"Unknown sampler {self.sampler!r}; expected one of {', '.join(SAMPLERS)}."

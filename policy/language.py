@@ -123,29 +123,6 @@ def get_text_encoder() -> TextEncoder:
         return _SHARED
 
 
-def nearest(
-    text: str, candidates: Sequence[str], encoder: TextEncoder | None = None
-) -> tuple[int, float]:
-    """The candidate closest in meaning to `text` (e.g. the nearest trained instruction).
-
-    Args:
-        text: the query instruction.
-        candidates: M instructions to compare against.
-        encoder: defaults to `get_text_encoder()`.
-
-    Returns:
-        (index into candidates, cosine similarity in [-1, 1]).
-    """
-    if not isinstance(text, str):
-        raise InstructionError(f"The instruction should be a string. Got {type(text).__name__}.")
-    candidates = _check_texts(candidates, what="candidate instructions")
-    encoder = encoder or get_text_encoder()
-    query = encoder.encode([text])[0]
-    similarities = encoder.encode(candidates) @ query
-    index = int(np.argmax(similarities))
-    return index, float(similarities[index])
-
-
 def _check_texts(texts: Sequence[str], what: str = "instructions") -> list[str]:
     if isinstance(texts, str):
         raise InstructionError(f"Pass a list of {what}, not one string: [{texts!r}].")

@@ -276,23 +276,6 @@ class ModAttnPolicy(Policy):
         return loss
 
     @torch.no_grad()
-    def predict_positions(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """What the position sub-modules believe, in raw units (metres, world frame).
-
-        Returns "target", "ee" (B, 3) and "displacement" (B, 3, target minus end effector).
-        Useful to show in the app what the policy thinks it is reaching for.
-        """
-        out = self.forward_modules(obs)
-        zero = torch.zeros_like(out["displacement"])
-        return {
-            "target": self._unnormalize_position(out["target"]),
-            "ee": self._unnormalize_position(out["ee"]),
-            # a difference of positions scales but does not shift
-            "displacement": self._unnormalize_position(out["displacement"])
-            - self._unnormalize_position(zero),
-        }
-
-    @torch.no_grad()
     def sample(
         self,
         obs: dict[str, torch.Tensor],

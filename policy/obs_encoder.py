@@ -13,9 +13,6 @@ from torch import nn
 
 from policy.config import PolicyConfig
 
-IMAGE_FEATURES = 64
-LANG_FEATURES = 32
-
 
 class ObservationEncoder(nn.Module):
     """obs dict -> (B, out_dim) features.
@@ -33,11 +30,11 @@ class ObservationEncoder(nn.Module):
         if config.image_size is not None:
             from policy.vision import ResNet18GN
 
-            self.vision = ResNet18GN(width=config.vision_width, out_dim=IMAGE_FEATURES)
-            self.out_dim += IMAGE_FEATURES
+            self.vision = ResNet18GN(width=config.vision_width, out_dim=config.image_features)
+            self.out_dim += config.image_features
         if config.lang_dim is not None:
-            self.lang = nn.Linear(config.lang_dim, LANG_FEATURES)
-            self.out_dim += LANG_FEATURES
+            self.lang = nn.Linear(config.lang_dim, config.lang_features)
+            self.out_dim += config.lang_features
 
     def forward(
         self, obs: dict[str, torch.Tensor], state_norm: torch.Tensor | None

@@ -29,8 +29,9 @@ from tqdm.auto import tqdm
 
 from policy.base import Policy
 from policy.checkpoint import CONFIG_FILE, LOG_FILE, WEIGHTS_FILE, save_checkpoint
+from policy.config import PolicyConfig
 from policy.dataset import WindowDataset
-from policy.errors import CheckpointError, ConfigError
+from policy.errors import CheckpointError, ConfigError, PolicyError
 
 STATE_FILE = "training_state.pt"
 # What training writes into its output directory; anything else there is someone else's.
@@ -311,6 +312,15 @@ def _save(out_dir, policy, optimizer, schedule, ema, params, step, dataset, conf
     os.replace(tmp, out_dir / STATE_FILE)
 
 
+def _same_config(recorded: dict | None, config: PolicyConfig) -> bool:
+    """The recorded policy config means `config` (compared parsed, so that a state file
+    written before the options were stored in full still matches)."""
+    try:
+        return recorded is not None and PolicyConfig.from_dict(recorded) == config
+    except PolicyError:
+        return False
+
+
 def _resume(path: Path, policy, optimizer, schedule, ema, config: TrainConfig, dataset) -> int:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
@@ -318,7 +328,7 @@ def _resume(path: Path, policy, optimizer, schedule, ema, config: TrainConfig, d
         raise CheckpointError(
             f"{path} is corrupt and cannot be resumed from ({exc}); delete it to start over."
         ) from exc
-    if state.get("policy_config") != policy.config.to_dict():
+    if not _same_config(state.get("policy_config"), policy.config):
         raise CheckpointError(
             f"{path} belongs to a run with another policy config; use a new --out or delete it."
         )
@@ -365,9 +375,3 @@ def _truncate_log(path: Path, step: int) -> None:
         except (json.JSONDecodeError, KeyError, TypeError):
             continue
     path.write_text("".join(k + "\n" for k in keep))
-
-
-def count_parameters(policy: Policy) -> dict[str, int]:
-    total = sum(p.numel() for p in policy.parameters())
-    trainable = sum(p.numel() for p in policy.trainable_parameters())
-    return {"total": total, "trainable": trainable}

@@ -118,7 +118,6 @@ class DrumEnv(ArmTaskEnv):
         self.drum_mocap = self.model.body_mocapid[self.model.body("drum").id]
         self.touch_adr = self.model.sensor_adr[self.model.sensor("drum_touch").id]
         self.head_force = 0.0
-        self.quiet_time = 0.0
 
     def _build_spec(self) -> mujoco.MjSpec:
         return build_drum_spec()
@@ -145,15 +144,10 @@ class DrumEnv(ArmTaskEnv):
         self.data.mocap_pos[self.drum_mocap] = [xy[0], xy[1], 0.0]
         self.counter.reset()
         self.head_force = 0.0
-        self.quiet_time = 0.0
 
     def _after_physics_step(self) -> None:
         self.head_force = float(self.data.sensordata[self.touch_adr])
         self.counter.update(self.head_force, self.physics_dt)
-        if self.head_force < self.counter.end_force:
-            self.quiet_time += self.physics_dt
-        else:
-            self.quiet_time = 0.0
 
     def _target_pos(self) -> np.ndarray:
         return self.drum_pos
@@ -163,7 +157,7 @@ class DrumEnv(ArmTaskEnv):
         resting = np.linalg.norm(self.tcp_velocity()) < REST_SPEED
         target = self.target_hits
         success = (
-            hits == target and not self.counter.active and self.quiet_time >= REST_TIME and resting
+            hits == target and not self.counter.active and self.counter.quiet_for >= REST_TIME and resting
         )
         # "fourth hit" for the three-strike task, as before counts existed
         failure = f"{_ORDINALS[target]} hit" if hits > target else ""

@@ -18,23 +18,20 @@ import argparse
 import numpy as np
 
 import scenes
+from app.episode import Episode, ExpertDriver, ReplayDriver
 from scenes.experts import DuckExpert
 
 
 def run(env, seed: int, policy=None, actions: np.ndarray | None = None):
     """One episode from reset(seed): closed loop with `policy` or open loop with `actions`
     (held at the last one). Returns (last info, the (T, 7) actions issued)."""
-    obs, info = env.reset(seed=seed)
     issued = []
-    while True:
-        if policy is not None:
-            action = policy(obs, info)
-        else:
-            action = actions[min(len(issued), len(actions) - 1)]
-        issued.append(action)
-        obs, _, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
-            return info, np.array(issued)
+    driver = ExpertDriver(lambda _env: policy) if policy is not None else ReplayDriver(actions)
+    episode = Episode(
+        env, driver, seed, observer=lambda e: issued.append(e.action) if e.step else None
+    )
+    episode.run()
+    return episode.info, np.array(issued)
 
 
 def average_of_strategies(env, seed: int) -> dict:

@@ -179,12 +179,14 @@ def test_modattn_supervises_its_position_modules_when_labels_are_present() -> No
 
     # learning the aux task moves the predicted target (raw metres) towards the label
     optimiser = torch.optim.Adam(policy.parameters(), lr=1e-3)
-    before = (policy.predict_positions(batch)["target"] - batch["target_pos"]).abs().mean()
+    with torch.no_grad():
+        before = policy.loss_terms(batch)["target"]
     for _ in range(30):
         optimiser.zero_grad()
         policy.compute_loss(batch).backward()
         optimiser.step()
-    after = (policy.predict_positions(batch)["target"] - batch["target_pos"]).abs().mean()
+    with torch.no_grad():
+        after = policy.loss_terms(batch)["target"]
     assert after < 0.5 * before
 
 
@@ -234,9 +236,9 @@ def test_history_and_label_shapes_are_checked() -> None:
     ],
 )
 def test_impossible_options_name_the_field(method: str, options: dict, field: str) -> None:
-    config = PolicyConfig(
-        method=method, task="duck", action_dim=7, state_dim=7, image_size=32, lang_dim=384,
-        vision_width=8, method_options=options,
-    )  # fmt: skip
+    # The config parses its method's options, so it fails before any network is built.
     with pytest.raises(ConfigError, match=field):
-        build_policy(config)
+        PolicyConfig(
+            method=method, task="duck", action_dim=7, state_dim=7, image_size=32, lang_dim=384,
+            vision_width=8, method_options=options,
+        )  # fmt: skip

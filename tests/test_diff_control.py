@@ -58,7 +58,8 @@ def test_stage_two_changes_the_copy_and_leaves_the_base_bit_identical(base):
     before = {k: v.clone() for k, v in dc.state_dict().items()}
     params = list(dc.trainable_parameters())
     assert all(p.requires_grad for p in params)
-    assert not any(p.requires_grad for p in dc.base_parameters())
+    base_params = [p for n, p in dc.named_parameters() if not n.startswith("transition.")]
+    assert base_params and not any(p.requires_grad for p in base_params)
     optimizer = torch.optim.AdamW(params, lr=1e-3)
     ids = {id(p) for group in optimizer.param_groups for p in group["params"]}
     assert ids == {id(p) for p in dc.transition.parameters()}

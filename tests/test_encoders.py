@@ -13,7 +13,6 @@ from policy.language import (
     InstructionError,
     TextEncoder,
     get_text_encoder,
-    nearest,
 )
 from policy.vision import ResNet18GN
 
@@ -116,15 +115,6 @@ def test_paraphrases_are_closer_than_other_tasks(encoder: TextEncoder) -> None:
     assert duck @ paraphrase > duck @ drum + 0.2
 
 
-def test_nearest_trained_instruction(encoder: TextEncoder) -> None:
-    trained = ["hit the drum three times", "scoop the duck out of the water", "wave hello"]
-    index, similarity = nearest("please take the duck out of the tank", trained, encoder)
-    assert index == 1
-    assert 0.3 < similarity <= 1.0
-    index, similarity = nearest(trained[0], trained, encoder)
-    assert index == 0 and similarity == pytest.approx(1.0, abs=1e-5)
-
-
 @pytest.mark.parametrize("bad, message", [([], "empty"), ([""], "empty"), (["ok", 3], "strings")])
 def test_bad_instructions_give_clear_errors(encoder: TextEncoder, bad, message: str) -> None:
     with pytest.raises(InstructionError, match=message):
@@ -132,8 +122,6 @@ def test_bad_instructions_give_clear_errors(encoder: TextEncoder, bad, message: 
     assert issubclass(InstructionError, PolicyError)
 
 
-def test_nearest_rejects_no_candidates(encoder: TextEncoder) -> None:
-    with pytest.raises(InstructionError, match="empty"):
-        nearest("scoop the duck", [], encoder)
+def test_one_string_is_not_a_list(encoder: TextEncoder) -> None:
     with pytest.raises(InstructionError, match="list"):
         encoder.encode("one string, not a list")

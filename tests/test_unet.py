@@ -89,12 +89,11 @@ def test_impossible_policy_configs_are_rejected(kwargs, match):
 
 
 def test_unknown_method_option_is_rejected():
-    cfg = PolicyConfig(
-        method="diffusion_policy",
-        task="cosine",
-        action_dim=1,
-        state_dim=1,
-        method_options={"unet": {}, "num_train_steps": 3},
-    )
     with pytest.raises(ConfigError, match="num_train_steps"):
-        build_policy(cfg)
+        PolicyConfig(
+            method="diffusion_policy",
+            task="cosine",
+            action_dim=1,
+            state_dim=1,
+            method_options={"unet": {}, "num_train_steps": 3},
+        )
