@@ -97,15 +97,19 @@ def interleaved(calls: dict[str, object], repeats: int) -> dict[str, dict[str, f
     }
 
 
-def sgemm_gflops(repeats: int = 7) -> float:
-    """The machine's float32 1024 x 1024 matrix-multiply rate with torch's current threads."""
+def sgemm_gflops(repeats: int = 7) -> tuple[float, float]:
+    """The machine's float32 1024 x 1024 matrix-multiply rate with torch's current threads:
+    (per wall second, per CPU second of the calling thread)."""
     import numpy as np
     import torch
 
     a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
     torch.mm(a, b)
-    times = [_timed(lambda: torch.mm(a, b))[0] for _ in range(repeats)]
-    return round(2 * 1024**3 / (float(np.median(times)) / 1000.0) / 1e9, 1)
+    times = np.array([_timed(lambda: torch.mm(a, b)) for _ in range(repeats)])
+    wall, cpu = np.median(times, axis=0)
+    return round(2 * 1024**3 / (wall / 1000.0) / 1e9, 1), round(
+        2 * 1024**3 / (cpu / 1000.0) / 1e9, 1
+    )
 
 
 def window_flops(call) -> int:
@@ -209,46 +213,57 @@ def first_calls(policies: dict, obs: dict) -> tuple[dict, list[dict]]:
 
 
 def policy_rows(policies, fast, obs, batches, repeats, sampler, steps, phase) -> list[dict]:
+    """Rows for every method and path at each batch; all calls of one batch are interleaved,
+    so the Diff-Control / Diffusion Policy and fast / eager ratios compare like with like."""
     import torch
 
-    from policy.fast import sampler_backend
-
     rows = []
-    for method, policy in policies.items():
-        prev = None
-        if policy.uses_history:
-            prev = policy.sample(obs)[:, 0]
-        kwargs = {"sampler": sampler, "steps": steps} if policy.stochastic else {}
-        for n in batches:
+    prevs = {m: p.sample(obs)[:, 0] if p.uses_history else None for m, p in policies.items()}
+    for n in batches:
+        calls, flops = {}, {}
+        for method, policy in policies.items():
+            kwargs = {"sampler": sampler, "steps": steps} if policy.stochastic else {}
 
-            def eager(p=policy, n=n, h=prev, kw=kwargs):
+            def eager(p=policy, n=n, h=prevs[method], kw=kwargs):
                 with torch.no_grad():
                     return p.sample(obs, n, h, **kw)
 
-            def quick(s=fast[method], n=n, h=prev, kw=kwargs):
+            def quick(s=fast[method], n=n, h=prevs[method], kw=kwargs):
                 return s.sample(obs, n, h, **kw)
 
-            flops = window_flops(eager)
-            times = interleaved({"eager": eager, "fast": quick}, repeats)
-            for path, t in times.items():
-                rows.append(
-                    {
-                        "method": method,
-                        "sampler": sampler if policy.stochastic else "-",
-                        "steps": steps if policy.stochastic else 0,
-                        "batch": n,
-                        "path": path,
-                        "backend": "eager" if path == "eager" else sampler_backend(fast[method]),
-                        "ms_median": t["ms"],
-                        "cpu_ms_median": t["cpu_ms"],
-                        "mflop": round(flops / 1e6, 1),
-                        "gflops": round(flops / (t["ms"] / 1000.0) / 1e9, 2),
-                        "repeats": repeats,
-                        "phase": phase,
-                        "load": _load(),
-                    }
-                )
+            flops[method] = window_flops(eager)
+            calls[(method, "eager")], calls[(method, "fast")] = eager, quick
+        for (method, path), t in interleaved(calls, repeats).items():
+            policy = policies[method]
+            rows.append(
+                {
+                    "method": method,
+                    "sampler": sampler if policy.stochastic else "-",
+                    "steps": steps if policy.stochastic else 0,
+                    "batch": n,
+                    "path": path,
+                    "backend": _backend(path, fast[method], policy, n),
+                    "ms_median": t["ms"],
+                    "cpu_ms_median": t["cpu_ms"],
+                    "mflop": round(flops[method] / 1e6, 1),
+                    "gflops": round(flops[method] / (t["ms"] / 1000.0) / 1e9, 2),
+                    "gflops_per_cpu_s": round(flops[method] / (t["cpu_ms"] / 1000.0) / 1e9, 2),
+                    "repeats": repeats,
+                    "phase": phase,
+                    "load": _load(),
+                }
+            )
     return rows
+
+
+def _backend(path: str, sampler, policy, n: int) -> str:
+    from policy.fast import EAGER_FROM_WINDOWS, sampler_backend
+
+    if path == "eager":
+        return "eager"
+    if policy.stochastic and n >= EAGER_FROM_WINDOWS:
+        return "eager(N)"  # the fast path hands calls this large to the policy's own sample
+    return sampler_backend(sampler)
 
 
 def _pick(rows, method, path, batch=1, phase="quiet", sampler="ddim"):
@@ -352,8 +367,9 @@ def run(args: argparse.Namespace) -> int:
             "cpus": os.cpu_count(),
             "torch": torch.__version__,
             "threads": threads,
-            "sgemm_1024_gflops": gemm,
-            "sgemm_1024_gflops_loaded": gemm_loaded,
+            "sgemm_1024_gflops": gemm[0],
+            "sgemm_1024_gflops_per_cpu_s": gemm[1],
+            "sgemm_1024_gflops_loaded": gemm_loaded and gemm_loaded[0],
             "load_before": load_before,
             "load_after": _load(),
         },
@@ -374,7 +390,7 @@ def print_table(result: dict) -> None:
     m = result["machine"]
     print(
         f"{m['cpus']} CPUs, {m['threads']} thread(s), torch {m['torch']}; "
-        f"sgemm 1024: {m['sgemm_1024_gflops']} GFLOP/s; load {m['load_before']} -> {m['load_after']}"
+        f"sgemm 1024: {m['sgemm_1024_gflops']} GFLOP/s ({m['sgemm_1024_gflops_per_cpu_s']} per CPU s); load {m['load_before']} -> {m['load_after']}"
     )
     print(f"\nfirst call ({result['task']}):")
     for r in result["first_call"]:
@@ -383,13 +399,13 @@ def print_table(result: dict) -> None:
             f"({r['graphs_exported']} graphs exported), first call {r['fast_first_ms']} ms; "
             f"eager first call {r['eager_first_ms']} ms"
         )
-    head = f"{'method':>16} {'sampler':>7} {'N':>3} {'path':>5} {'backend':>11} {'ms':>8} {'cpu ms':>8} {'MFLOP':>7} {'GFLOP/s':>7} {'phase':>6}  load"
+    head = f"{'method':>16} {'sampler':>7} {'N':>3} {'path':>5} {'backend':>11} {'ms':>8} {'cpu ms':>8} {'MFLOP':>7} {'GFLOP/s':>7} {'/cpu s':>7} {'phase':>6}  load"
     print("\n" + head)
     for r in result["rows"]:
         print(
             f"{r['method']:>16} {r['sampler']:>7} {r['batch']:>3} {r['path']:>5} {r['backend']:>11} "
             f"{r['ms_median']:>8.2f} {r['cpu_ms_median']:>8.2f} {r['mflop']:>7.1f} {r['gflops']:>7.2f} "
-            f"{r['phase']:>6}  {r['load'][0]}"
+            f"{r['gflops_per_cpu_s']:>7.2f} {r['phase']:>6}  {r['load'][0]}"
         )
     print(
         f"\nDiff-Control / Diffusion Policy (DDIM, N=1): {result['diff_control_over_diffusion_policy']}"

@@ -395,6 +395,10 @@ class _OrtModule:
 
 
 BACKENDS = ("auto", "onnxruntime", "torch")
+#: From this many windows per call the policy's own `sample` is used: at batch 32 torch's
+#: convolutions beat onnxruntime's and the per-operator overhead that the restructured
+#: network saves is a small part of the time (docs/bench.md).
+EAGER_FROM_WINDOWS = 32
 #: bumped when the exported graphs change, so stale cached ones are not reused.
 _GRAPH_VERSION = "1"
 _warned: set[str] = set()
@@ -584,6 +588,8 @@ class FastSampler:
             raise ConfigError(
                 f"Denoising steps should be between 1 and {opts.num_train_timesteps}. Got {steps}."
             )
+        if policy.check_batch(obs, need_action=False) * num_samples >= EAGER_FROM_WINDOWS:
+            return policy.sample(obs, num_samples, prev_action, generator, steps, sampler)
         feature = self.encode_obs(obs)
         b = feature.shape[0]
         net, run, control = self.base, self._run_base, None

@@ -69,6 +69,15 @@ def test_fast_windows_equal_the_eager_ones(shipped, cache, backend, method, samp
     assert changed == (method == "diff_control")
 
 
+def test_large_batches_go_to_the_policys_own_sample(shipped, cache):
+    policy = shipped["diff_control"]
+    quick = fast.FastSampler(policy, cache_dir=cache)
+    obs = duck_obs()
+    prev = seeded(policy, obs)[:, 0]
+    n = fast.EAGER_FROM_WINDOWS
+    assert torch.equal(seeded(quick, obs, n, prev), seeded(policy, obs, n, prev))
+
+
 @pytest.mark.skipif(not fast.onnxruntime_available(), reason="needs onnxruntime")
 @pytest.mark.parametrize("method", ["image_bc", "bcz_lstm", "modattn"])
 def test_regression_baselines_fast_equal_eager(shipped, cache, method):
