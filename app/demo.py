@@ -20,7 +20,9 @@ TASKS = ("duck", "drum", "cosine")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", default="duck", help="first task shown: duck, drum or cosine")
+    parser.add_argument(
+        "--task", default="drum", help="first task shown: drum (default), duck or cosine"
+    )
     parser.add_argument(
         "--host",
         default="127.0.0.1",

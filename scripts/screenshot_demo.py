@@ -62,7 +62,10 @@ def main() -> int:
     if not chromium.CHROMIUM.exists():
         print(f"screenshot_demo: {chromium.CHROMIUM} is missing (apt-get install chromium)")
         return 2
-    app = DemoApp(task=args.task, port=0, stream_hz=2.0)
+    # The world waits at each replan for the drawn windows, so that they start where the
+    # tool is when the picture is taken.
+    moment = Moment(args)
+    app = DemoApp(task=args.task, port=0, stream_hz=2.0, wait_for_overlays=True, pause_when=moment)
     try:
         if args.view is not None:
             if args.view not in app.panel.view.options:
@@ -80,14 +83,17 @@ def main() -> int:
         with sync_playwright() as p:
             browser = chromium.launch(p)
             page = browser.new_page(viewport={"width": args.width, "height": args.height})
-            page.set_default_timeout(120_000)
+            # A software-rendered page on a busy machine can take minutes per frame.
+            page.set_default_timeout(900_000)
             page.goto(app.url)
             page.get_by_text("Task", exact=True).wait_for()
             page.locator("canvas").first.wait_for()
             app.session.sync()
-            time.sleep(6)  # meshes, labels and the plot arrive; SwiftShader draws them
+            time.sleep(10)  # meshes, labels and the plot arrive; SwiftShader draws them
+            # Nothing changes any more: stop streaming so the page only has the shot to draw.
+            app.session.set_stream_hz(0)
             chromium.hide_notifications(page)
-            time.sleep(1)
+            time.sleep(2)
             args.out.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(args.out))
             browser.close()
@@ -97,51 +103,55 @@ def main() -> int:
     return 0
 
 
-def stage_run(app, args) -> tuple[bool, str]:
-    """Press Run with the page's defaults and pause at the moment asked for; returns whether
-    it came and a line saying what the picture shows."""
-    from app.web.tasks import TASKS
+class Moment:
+    """Decides, on the simulation thread, at which complete replan the world pauses."""
 
+    def __init__(self, args) -> None:
+        from app.web.tasks import TASKS
+
+        self.args = args
+        self.view = TASKS[args.task]
+        self.found: str | None = None
+        self.hits_seen_at: int | None = None
+
+    def __call__(self, plan, info) -> bool:
+        args = self.args
+        if args.task == "duck":
+            if plan.step * 0.1 >= args.seconds:
+                self.found = f"duck, the replan at step {plan.step}"
+            return self.found is not None
+        hits = int(info.get("hits", 0))
+        if self.hits_seen_at is None and hits >= args.hits:
+            self.hits_seen_at = plan.step
+        if self.hits_seen_at is None or plan.compare_samples is None:
+            return False
+        mine = self.view.spread(plan.samples, plan.target, None)
+        other = self.view.spread(plan.compare_samples, plan.target, None)
+        if args.any_replan or (other.minority > 0 and mine.minority == 0):
+            self.found = (
+                f"drum, the replan at step {plan.step} ({hits} hits): {mine.text} "
+                f"(Diff-Control), {other.text} (Diffusion Policy)"
+            )
+            return True
+        return False
+
+
+def stage_run(app, args) -> tuple[bool, str]:
+    """Press Run with the page's defaults and wait until the world pauses at the moment;
+    returns whether it came and a line saying what the picture shows."""
     panel, session = app.panel, app.session
+    moment = session.pause_when
+    moment.found, moment.hits_seen_at = None, None
     if not panel.on_run():
         raise SystemExit(f"screenshot_demo: could not start a run: {panel.feedback.content}")
-    deadline = time.monotonic() + 600
-    counted_at: int | None = None
-    view = TASKS[args.task]
-    while time.monotonic() < deadline:
-        frame = session.frame
-        if frame.status != "running":
-            break
-        plan = frame.plan
-        complete = (
-            plan is not None
-            and plan.complete
-            and (not panel.compare.value or plan.compare_samples is not None)
-        )
-        if args.task == "drum":
-            if counted_at is None and (frame.hits or 0) >= args.hits:
-                counted_at = frame.steps
-            if counted_at is not None and complete and plan.step >= counted_at:
-                mine = view.spread(plan.samples, plan.target, None)
-                other = (
-                    view.spread(plan.compare_samples, plan.target, None)
-                    if plan.compare_samples is not None
-                    else None
-                )
-                split = other is not None and other.minority > 0 and mine.minority == 0
-                if args.any_replan or split:
-                    panel.pause.value = True
-                    return True, (
-                        f"screenshot_demo: drum, replan at step {plan.step} ({frame.hits} hits): "
-                        f"{mine.text} (Diff-Control), {other.text if other else '-'} "
-                        "(Diffusion Policy)"
-                    )
-        elif frame.elapsed >= args.seconds and complete:
-            panel.pause.value = True
-            return True, f"screenshot_demo: duck, paused at step {frame.steps}"
-        time.sleep(0.02)
+    deadline = time.monotonic() + 1200
+    while time.monotonic() < deadline and session.frame.status == "running":
+        time.sleep(0.1)
+    frame = session.sync()
+    if moment.found is not None and frame.status == "paused":
+        return True, f"screenshot_demo: {moment.found}"
     panel.pause.value = True
-    return False, f"screenshot_demo: the run ended first ({session.frame.status})"
+    return False, f"screenshot_demo: the run ended first ({frame.status})"
 
 
 if __name__ == "__main__":

@@ -539,9 +539,10 @@ def test_windows_stay_after_a_run_ends_and_the_failure_is_in_the_tasks_words():
         assert panel.on_run(), panel.feedback.content
         wait_for(lambda: session.frame.status != "running", timeout=90, what="the run to end")
         frame = session.sync()
-        # 20 steps cannot make three strikes: it says how many, against the count asked.
-        assert frame.status.startswith("failed: time is up at ") and "of 3 hits" in frame.status
-        assert "of 3 hits" in panel.message.content
+        # Too short to succeed: it says how many hits, against the count asked (an untrained
+        # policy may even strike three times, but it cannot come to rest in 2 s).
+        assert frame.status.startswith("failed: ") and "hits" in frame.status
+        assert frame.status.removeprefix("failed: ") in panel.message.content
         # The last windows stay on screen until the next Run (a busy machine may bring the
         # last replan's extra samples after the end).
         wait_for(lambda: session.sync().plan is not None, what="the last replan's windows")

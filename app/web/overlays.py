@@ -26,12 +26,12 @@ METHOD_COLORS: dict[str, tuple[tuple[int, int, int], str]] = {
 EXECUTED_COLOR = ((20, 20, 20), "black")
 PREVIOUS_COLOR = ((220, 0, 120), "pink")
 #: Widths in screen pixels.
-SAMPLE_PX = 3.0
+SAMPLE_PX = 4.0
 CHOSEN_PX = 7.0
 PATH_PX = 4.0
 PREVIOUS_PX = 5.0
 #: Diameter of the dot at each window's end, metres.
-END_DOT = 0.014
+END_DOT = 0.009
 
 
 def method_color(method: str) -> tuple[int, int, int]:
@@ -121,7 +121,9 @@ class PlanOverlay:
             node.remove()
         self.visible_sets.pop(key, None)
 
-    def _show_set(self, key: str, method: str, label: str, samples: np.ndarray | None) -> None:
+    def _show_set(
+        self, key: str, method: str, label: str, samples: np.ndarray | None, lift: float
+    ) -> None:
         if samples is None or len(samples) == 0:
             for part in ("", "_chosen", "_ends", "_label"):
                 self._clear(key + part)
@@ -129,9 +131,9 @@ class PlanOverlay:
         samples = np.asarray(samples)
         self._lines(key, window_segments(samples), method_color(method), SAMPLE_PX)
         self._dots(key + "_ends", samples[:, -1, :3], method_color(method))
-        # The label sits past the lowest end point, clear of the bundle.
+        # Beside the bundle's end, the two methods' labels `lift` apart so they never overlap.
         ends = samples[:, -1, :3]
-        self._label(key + "_label", label, ends[np.argmin(ends[:, 2])] + [0.02, 0.0, 0.0])
+        self._label(key + "_label", label, ends.mean(axis=0) + [0.03, 0.0, lift])
 
     # ---- what the view calls ------------------------------------------------------------
     def show_plan(self, plan: Plan | None, labels: dict[str, str] | None = None) -> None:
@@ -147,7 +149,7 @@ class PlanOverlay:
                         self._clear(key)
                 return
             self._show_set(
-                "samples", plan.method, labels.get(plan.method, plan.method), plan.samples
+                "samples", plan.method, labels.get(plan.method, plan.method), plan.samples, 0.03
             )
             # The window that is executed, drawn over its bundle.
             self._lines(
@@ -162,6 +164,7 @@ class PlanOverlay:
                 compare or "",
                 labels.get(compare or "", compare or ""),
                 plan.compare_samples if compare else None,
+                -0.03,
             )
             if plan.prev_window is None:
                 self._clear("previous")

@@ -25,7 +25,7 @@ from app.web.overlays import EXECUTED_COLOR, PREVIOUS_COLOR, color_name
 from app.web.plot import WindowPlot
 from app.web.policies import LABEL_METHODS, METHOD_LABELS, compare_partner
 from app.web.session import MAX_DENOISING_STEPS, MAX_SAMPLES, Session
-from app.web.tasks import LABEL_TASKS, TASK_LABELS, TASKS
+from app.web.tasks import LABEL_TASKS, TARGET_HITS, TASK_LABELS, TASKS
 
 _UNAVAILABLE = " (unavailable)"
 #: Camera presets: the task from the side, where the windows' up and down (the drum's strike
@@ -243,7 +243,14 @@ class Panel:
                 self.policy.value = self._method_label(self.session.options.method)
             return
         self.session.set_options(method=method)
+        self._enable_sampling(method)
         self._show_legend(self.session.frame, method)
+
+    def _enable_sampling(self, method: str) -> None:
+        """The sampling controls do nothing for the scripted expert: off while it is chosen."""
+        expert = method == "expert"
+        for handle in (self.compare, self.samples, self.denoising):
+            handle.disabled = expert
 
     def refused(self, why: str) -> None:
         """A value a browser sent was refused or clamped (from `GuiGate`)."""
@@ -271,6 +278,7 @@ class Panel:
             self.policy.value = self._method_label(session.options.method, available)
             self.compare.value = session.options.compare
             self.occlude.value = False
+        self._enable_sampling(session.options.method if robot else "diff_control")
         by_reason: dict[str, list[str]] = {}
         for m, why in available.items():
             if why is not None and m != "expert":
@@ -319,7 +327,7 @@ class Panel:
             return
         self.status.value = frame.status
         if frame.hits is not None:
-            self.hits.value = f"{frame.hits} of 3"
+            self.hits.value = f"{frame.hits} of {TARGET_HITS}"
         self.duck_height.value = (
             "" if frame.duck_height is None else f"{100 * frame.duck_height:.1f}"
         )
@@ -420,7 +428,7 @@ def spread_text(frame: Frame) -> str:
         return ""
     view = TASKS[frame.task]
     target = None if plan.target is None else np.asarray(plan.target)
-    lines = [f"**At step {plan.step}** ({plan.step * 0.1:.1f} s):"]
+    lines = [f"**How far apart the samples are** (replan at step {plan.step}):"]
     sets = [(plan.method, plan.samples)]
     if plan.compare_method is not None and plan.compare_samples is not None:
         sets.append((plan.compare_method, plan.compare_samples))

@@ -41,7 +41,7 @@ class WindowPlot:
                 {"label": "step of the window"},
                 {"label": ""},
             ),
-            height=190,
+            height=175,
         )
         #: (task, methods and sample counts) of what the chart holds, for tests.
         self.shown: tuple | None = None
@@ -86,8 +86,7 @@ class WindowPlot:
             series.append(
                 {"label": label, "stroke": "rgba(90,90,90,0.9)", "width": 1, "dash": [6, 4]}
             )
-        names = " and ".join(labels.get(m, m) for m, _ in sets)
-        self.handle.title = f"{view.plot_title}: {names}"
+        self.handle.title = view.plot_title
         self.handle.axes = ({"label": "step of the window"}, {"label": view.plot_axis})
         # Series and data change together: their lengths must match on the page.
         with self.server.atomic():

@@ -42,7 +42,7 @@ class DemoApp:
 
     def __init__(
         self,
-        task: str = "duck",
+        task: str = "drum",
         host: str = "127.0.0.1",
         port: int = 8080,
         stream_hz: float = 10.0,

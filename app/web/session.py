@@ -76,6 +76,9 @@ class View(Protocol):
 
     def draw(self, frame: Frame) -> None: ...
 
+    def backlog(self) -> int:
+        """Messages the slowest connected page has not yet been sent."""
+
 
 def default_make_env(task: str):
     return catalogue.task(task).make_env()
@@ -115,6 +118,11 @@ class Session:
         stream_hz: most frames per second sent to browsers; 0 pauses streaming.
         make_env: `make_env(task) -> gymnasium.Env`.
         expert: `expert(env) -> callable(obs, info) -> action`, `scenes.expert` by default.
+        wait_for_overlays: the world waits at each replan until the extra samples are drawn
+            (screenshots and figures: the windows start where the tool is). Off in the demo:
+            the world never waits for what it does not execute.
+        pause_when: `pause_when(plan, info) -> bool`, checked when a replan's windows are
+            complete; True pauses the world there (scripts that stop at a moment).
     """
 
     def __init__(
@@ -125,6 +133,8 @@ class Session:
         stream_hz: float = 10.0,
         make_env: Callable = default_make_env,
         expert: Callable = default_expert,
+        wait_for_overlays: bool = False,
+        pause_when: Callable | None = None,
     ) -> None:
         if task not in TASKS:
             raise ValueError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
@@ -135,12 +145,16 @@ class Session:
         self.sampler = OverlaySampler()
         self._make_env = make_env
         self._make_expert = expert
+        self.wait_for_overlays = wait_for_overlays
+        self.pause_when = pause_when
+        self._waiting_for: int | None = None  # the run whose overlay the world waits for
         self._commands: queue.Queue[tuple[Callable, tuple, Future]] = queue.Queue()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._duck_target: tuple[np.ndarray, Future | None] | None = None
         self._duck_lock = threading.Lock()
+        self._options_lock = threading.Lock()
         self._dirty = True
 
         self.options = Options(method=_first_method(self.policies.available(task), task))
@@ -167,6 +181,7 @@ class Session:
         self._image_source: np.ndarray | None = None
         self._tick_times: list[float] = []
         self._seq = 0
+        self._sent_seq = 0  # the last frame handed to the view (the pages' markers carry it)
         #: The newest published frame (the panel's callbacks read it, never the env).
         self.frame = Frame(
             seq=0, world=0, task=task, method=self.options.method, status="idle", message=""
@@ -241,7 +256,8 @@ class Session:
         unknown = set(changes) - {"method", "num_samples", "denoising_steps", "compare"}
         if unknown:
             raise ValueError(f"Unknown session option {sorted(unknown)[0]!r}.")
-        self.options = replace(self.options, **changes)
+        with self._options_lock:  # two tabs' changes at once: neither is lost
+            self.options = replace(self.options, **changes)
         self._dirty = True
         return self.options
 
@@ -259,16 +275,16 @@ class Session:
                 running = self.status == "running"
                 period = self.control_dt if running else IDLE_DT
                 self._apply_duck_target()
-                if running:
+                self._take_overlay()
+                if running and self._waiting_for is None:
                     self._control_step()
                     self._measure_realtime(now)
                 else:
                     self._tick_times.clear()
-                self._take_overlay()
                 frame = self._publish()
                 self._stream(frame)
                 busy = (time.monotonic() - now) / period
-                self.rate.feedback(busy, self._backlog(), self.browsers.slowest(), frame.seq)
+                self.rate.feedback(busy, self._backlog(), self.browsers.slowest(), self._sent_seq)
                 next_tick += period
                 # Late (a slow replan): start again from now rather than rushing to catch up.
                 next_tick = max(next_tick, time.monotonic() - 0.5 * period)
@@ -305,18 +321,12 @@ class Session:
             self.view.draw(frame)
         except Exception:  # a broken browser connection must not stop the physics
             traceback.print_exc()
+        self._sent_seq = frame.seq
         self._dirty = False
         self.rate.sent(now)
 
     def _backlog(self) -> int:
-        """Messages the slowest browser has not yet been sent (0 if it cannot be told)."""
-        server = getattr(self.view, "server", None)
-        try:
-            buffer = server._websock_server._broadcast_buffer  # viser internals
-            cursors = list(buffer.generator_cursors.values())
-            return int(buffer.message_counter - min(cursors)) if cursors else 0
-        except Exception:
-            return 0
+        return 0 if self.view is None else self.view.backlog()
 
     def _measure_realtime(self, now: float) -> None:
         self._tick_times.append(now)
@@ -331,6 +341,7 @@ class Session:
         frame = self._publish()
         if self.view is not None and not self.rate.paused:
             self.view.draw(frame)
+            self._sent_seq = frame.seq
         return frame
 
     def _publish(self) -> Frame:
@@ -445,6 +456,7 @@ class Session:
 
     def _clear_episode(self) -> None:
         self.run = None
+        self._waiting_for = None
         self.plan = None
         self.steps = 0
         self.path = []
@@ -606,8 +618,10 @@ class Session:
                 self.message = f"Compare: {METHOD_LABELS[other]} failed ({exc})."
                 other = None
         if options.num_samples <= 1 and other is None:
-            self.plan = replace(drawn, complete=True)
+            self._show_plan(replace(drawn, complete=True))
             return
+        if self.wait_for_overlays:
+            self._waiting_for = run.id
         self.sampler.request(
             OverlayRequest(
                 run_id=run.id,
@@ -626,10 +640,18 @@ class Session:
         if result is not None:
             run_id, plan = result
             if self.run is not None and self.run.id == run_id:
-                self.plan = plan
+                self._waiting_for = None
+                self._show_plan(plan)
         error = self.sampler.take_error()
         if error is not None:
+            self._waiting_for = None
             self.message = error
+
+    def _show_plan(self, plan: Plan) -> None:
+        self.plan = plan
+        if self.pause_when is not None and self.status == "running":
+            if self.pause_when(plan, self.info):
+                self._set_paused(True)
 
 
 def _first_method(available: dict[str, str | None], task: str) -> str:

@@ -48,8 +48,9 @@ BROWSER_REPORT_JS = """
 """
 
 _REPORT = re.compile(r"^fps=(\d{1,4}(?:\.\d{1,3})?) frame=(-?\d{1,12})$")
-#: A report older than this is from a page that went away or stalled completely.
-REPORT_TTL_S = 6.0
+#: A report older than this is from a page that went away. (A page drawing a frame every few
+#: seconds also runs its report timer that rarely: keep its last word that long.)
+REPORT_TTL_S = 30.0
 
 
 def is_report(text: str) -> bool:

@@ -116,8 +116,8 @@ TASKS: dict[str, TaskView] = {
     "drum": TaskView(
         label="Drum beats",
         first_instruction="hit the drum three times",
-        plot_title="Tool height over each sampled window",
-        plot_axis="height above the drum head (cm)",
+        plot_title="Tool height, sampled windows",
+        plot_axis="cm above the head",
         plot_values=_drum_heights,
         spread=_drum_spread,
         reference=(STRIKE_ABOVE_HEAD * 100.0, "strike line"),
@@ -132,8 +132,8 @@ TASKS: dict[str, TaskView] = {
     "duck": TaskView(
         label="Duck scoop",
         first_instruction="scoop the duck out of the water",
-        plot_title="Scoop's distance to the duck over each sampled window",
-        plot_axis="distance to the duck (cm)",
+        plot_title="Ladle to duck, sampled windows",
+        plot_axis="cm to the duck",
         plot_values=_duck_distances,
         spread=_duck_spread,
         contrary=(
@@ -148,7 +148,7 @@ TASKS: dict[str, TaskView] = {
     "cosine": TaskView(
         label="Cosine toy",
         first_instruction="",
-        plot_title="Sampled windows of y = cos(phase)",
+        plot_title="y = cos(phase), sampled windows",
         plot_axis="y",
         plot_values=_cosine_values,
         spread=_cosine_spread,

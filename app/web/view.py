@@ -39,7 +39,7 @@ def camera_preset(view: str, workspace: np.ndarray, target: np.ndarray) -> tuple
     # Aim a little right of the task: the panel covers the right of the page.
     forward = (look_at - position) / np.linalg.norm(look_at - position)
     right = np.cross(forward, [0.0, 0.0, 1.0])
-    shift = 0.07 if view == VIEWS[0] else 0.12
+    shift = 0.2 if view == VIEWS[0] else 0.12
     look_at = look_at + shift * right / np.linalg.norm(right)
     return position, look_at
 
@@ -136,6 +136,16 @@ class DemoView:
             self.marker.content = frame_marker_html(frame.seq)
             self.frames_drawn += 1
             self.last_frame = frame
+
+    def backlog(self) -> int:
+        """Messages the slowest connected page has not yet been sent (0 if it cannot be
+        told: viser keeps the count in its broadcast buffer, which has no public reader)."""
+        try:
+            buffer = self.server._websock_server._broadcast_buffer
+            cursors = list(buffer.generator_cursors.values())
+            return int(buffer.message_counter - min(cursors)) if cursors else 0
+        except Exception:
+            return 0
 
     # ---- cameras ------------------------------------------------------------------------
     def apply_view(self) -> None:
