@@ -168,13 +168,16 @@ class _ResBlock(nn.Module):
     def film_pieces(self) -> list[int]:
         return [self.channels] * (2 if self.film_scale else 1)
 
-    def film_rows(self, cond: torch.Tensor) -> torch.Tensor:
-        """(N, cond_dim) -> (N, film_size): [scales of all branches, biases of all branches]."""
-        outs = [lin(F.mish(cond)) for lin in self.films]
-        if not self.film_scale:
-            return torch.cat(outs, dim=-1)
-        c = outs[0].shape[-1] // 2
-        return torch.cat([o[:, :c] for o in outs] + [o[:, c:] for o in outs], dim=-1)
+    def film_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The FiLM linears of all branches as one (film_size, cond_dim) weight and its bias,
+        rows ordered [scales of all branches, biases of all branches]."""
+        w = [lin.weight.detach() for lin in self.films]
+        b = [lin.bias.detach() for lin in self.films]
+        if self.film_scale:
+            c = w[0].shape[0] // 2
+            w = [x[:c] for x in w] + [x[c:] for x in w]
+            b = [x[:c] for x in b] + [x[c:] for x in b]
+        return torch.cat(w), torch.cat(b)
 
     def forward(self, x: torch.Tensor, film: list[torch.Tensor]) -> torch.Tensor:
         """x: (B, C_in, T); film: [scale, bias] or [bias], each (B, channels, 1)."""
@@ -237,6 +240,9 @@ class LeanDenoiser(nn.Module):
         self.blocks = [b for pair in blocks for b in pair]
         self.film_size = sum(b.film_size for b in self.blocks)
         self.film_pieces = [n for b in self.blocks for n in b.film_pieces]
+        weights = [blk.film_weights() for blk in self.blocks]
+        self.register_buffer("film_weight", torch.cat([w for w, _ in weights]))
+        self.register_buffer("film_bias", torch.cat([b for _, b in weights]))
         self.requires_grad_(False)
 
     @staticmethod
@@ -265,7 +271,8 @@ class LeanDenoiser(nn.Module):
         s, b = timesteps.shape[0], obs_feature.shape[0]
         steps = self.step_encoder(timesteps.repeat_interleave(b))
         cond = torch.cat([steps, obs_feature.repeat(s, 1)], dim=-1)
-        rows = torch.cat([blk.film_rows(cond) for blk in self.blocks], dim=-1)
+        # Every block's FiLM linear reads mish(cond): one matrix product for all of them.
+        rows = F.linear(F.mish(cond), self.film_weight, self.film_bias)
         return rows.reshape(s, b, self.film_size)
 
     @torch.no_grad()
