@@ -465,7 +465,8 @@ def test_policy_run_draws_samples_compare_and_previous_window(duck):
     assert len(panel.plot.handle.data) == 1 + 8 and len(panel.plot.handle.data[1]) == 16
     assert "Diff-Control (blue): end points" in panel.spread.content
     assert "Diffusion Policy (orange): end points" in panel.spread.content
-    assert panel.latency.value != "" and float(panel.latency.value) > 0
+    latency, late = panel.latency.value.split(" (")
+    assert float(latency) > 0 and late.endswith(f"of {frame.replans} late)")
     click(panel.reset)
 
 
@@ -706,6 +707,23 @@ def test_stream_rate_drops_under_load_and_recovers():
     assert rate.hz < 10.0
     rate.set_max(0)
     assert rate.paused and not rate.due()
+
+
+def test_the_page_says_when_the_world_runs_slow_and_what_helps():
+    from app.web.session import Session
+
+    session = Session("drum", policies=PolicyBook(availability=fake_availability, loader=loader))
+    try:
+        assert session._hint() == ""  # idle: nothing to say
+        session.status, session.realtime_factor, session.latency_ms = "running", 0.55, 900.0
+        hint = session._hint()
+        assert "0.55x real time" in hint and "900 ms" in hint
+        assert "Samples" in hint and "Compare" in hint
+        session.rate.feedback(0.1, browser=(1.0, 5), sent_seq=5)  # a page drawing 1 frame/s
+        assert "Your browser draws 1.0 frames/s" in session._hint()
+        assert "--stream-hz 2" in session._hint()
+    finally:
+        session.stop()
 
 
 def test_stream_rate_follows_what_the_browser_draws():

@@ -76,6 +76,8 @@ class Frame:
         execution_gap_cm: the last replan's gap (the paper's: the last executed action of the
             previous window against the first action of the new one), cm.
         latency_ms: the last replan's sampling time of the executed window.
+        replans, late_windows: replans of the run, and those whose executed window took longer
+            than a control tick (the world waited for it).
         realtime_factor: simulated over wall-clock time over the last two seconds of a run.
         stream_hz: frames per second sent to the browsers now (0: paused).
         browser_hz: the slowest connected browser's measured drawing rate (None: unknown).
@@ -104,6 +106,8 @@ class Frame:
     duck_height: float | None = None
     execution_gap_cm: float | None = None
     latency_ms: float | None = None
+    replans: int = 0
+    late_windows: int = 0
     realtime_factor: float | None = None
     stream_hz: float = 0.0
     browser_hz: float | None = None

@@ -333,7 +333,11 @@ class Panel:
         )
         self.elapsed.value = f"{frame.elapsed:.1f}"
         self.gap.value = "" if frame.execution_gap_cm is None else f"{frame.execution_gap_cm:.2f}"
-        self.latency.value = "" if frame.latency_ms is None else f"{frame.latency_ms:.0f}"
+        self.latency.value = (
+            ""
+            if frame.latency_ms is None
+            else f"{frame.latency_ms:.0f} ({frame.late_windows} of {frame.replans} late)"
+        )
         rtf = "" if frame.realtime_factor is None else f", {frame.realtime_factor:.2f}x real time"
         browser = "" if frame.browser_hz is None else f", browser draws {frame.browser_hz:.1f}/s"
         stream = "paused" if frame.stream_hz <= 0 else f"{frame.stream_hz:.1f} Hz"

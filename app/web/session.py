@@ -174,6 +174,8 @@ class Session:
         self.path: list[np.ndarray] = []
         self.execution_gap_cm: float | None = None
         self.latency_ms: float | None = None
+        self.replans = 0
+        self.late_windows = 0
         self.realtime_factor: float | None = None
         self.occlude_wanted = False
         self._moved_duck: np.ndarray | None = None
@@ -369,6 +371,8 @@ class Session:
             duck_height=float(info["duck_height"]) if "duck_height" in info else None,
             execution_gap_cm=self.execution_gap_cm,
             latency_ms=self.latency_ms,
+            replans=self.replans,
+            late_windows=self.late_windows,
             realtime_factor=self.realtime_factor,
             stream_hz=0.0 if self.rate.paused else self.rate.hz,
             browser_hz=self.rate.browser_hz,
@@ -462,6 +466,8 @@ class Session:
         self.path = []
         self.execution_gap_cm = None
         self.latency_ms = None
+        self.replans = 0
+        self.late_windows = 0
         self.realtime_factor = None
         self.status, self.message = "idle", ""
 
@@ -595,6 +601,11 @@ class Session:
         """A new window: show it at once if nothing else is asked, else have the sampler
         draw the rest (N - 1 more, Compare's N) and show the complete set when it is ready."""
         self.latency_ms = float(plan.latency_ms)
+        self.replans += 1
+        # The world waits for the executed window: one that takes longer than a control tick
+        # came late (the robot would have stood still that long).
+        if self.latency_ms > 1000.0 * self.control_dt:
+            self.late_windows += 1
         target = info_before.get("target_pos")
         drawn = Plan(
             method=run.method,
