@@ -173,7 +173,9 @@ def test_the_option_is_saved_and_old_checkpoints_load_without_it(base, tmp_path)
     # a checkpoint written before the option existed has no such key: it reads as 0
     save_checkpoint(tmp_path / "old", DiffControlPolicy.from_base(base), 1, "x")
     path = tmp_path / "old" / "config.json"
-    assert "blind_transition_prob" not in json.loads(path.read_text())["config"]["method_options"]
+    meta = json.loads(path.read_text())
+    meta["config"]["method_options"].pop("blind_transition_prob", None)
+    path.write_text(json.dumps(meta))
     old = load_checkpoint(tmp_path / "old")
     assert old.options.blind_transition_prob == 0.0
 
