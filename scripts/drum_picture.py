@@ -18,11 +18,11 @@ import argparse
 import json
 import os
 import sys
-from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
+from app.catalogue import PROTOCOL
+
 STRIKE_ABOVE_HEAD = 0.04  # m
 METHODS = ("diff_control", "diffusion_policy")
 
@@ -32,13 +32,17 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--samples", type=int, default=8)
     parser.add_argument("--run", default="diff_control", choices=METHODS)
-    parser.add_argument("--seed", type=int, default=10_000, help="first episode seed")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=PROTOCOL.seed_offset,
+        help=f"first episode seed (default {PROTOCOL.seed_offset}, evaluation's first)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
     args = parser.parse_args()
     if args.episodes < 1 or args.samples < 2:
         parser.error("--episodes must be >= 1 and --samples >= 2")
     os.environ.setdefault("MUJOCO_GL", "egl")
-    sys.path.insert(0, str(REPO))
     import scenes
     from app.checkpoints import load_executor
     from app.episode import Episode, PolicyDriver, SamplerSettings
