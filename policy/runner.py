@@ -33,6 +33,9 @@ class WindowExecutor:
         fast: sample with `policy.fast.make_fast(policy)` (exported graphs are cached on disk;
             the first executor of a checkpoint pays the export once). Falls back to eager,
             saying so once, where no fast path can be built.
+        sampler: what samples the windows, already built for this policy (e.g. another
+            executor's `sampler`, so a second executor of the same policy shares its fast
+            path); overrides `fast`.
     """
 
     def __init__(
@@ -42,11 +45,12 @@ class WindowExecutor:
         seed: int | None = None,
         denoising_steps: int | None = None,
         fast: bool = False,
+        sampler=None,
     ) -> None:
         self.policy = policy.to(device).eval()
         self.device = torch.device(device)
-        self.sampler = policy
-        if fast and self.device.type == "cpu":
+        self.sampler = policy if sampler is None else sampler
+        if fast and sampler is None and self.device.type == "cpu":
             from policy.fast import make_fast
 
             self.sampler = make_fast(self.policy)

@@ -186,7 +186,7 @@ def test_executor_fast_and_asynchronous_give_the_eager_episode(shipped, monkeypa
     eager = WindowExecutor(policy, seed=3)
     quick = WindowExecutor(policy, seed=3, fast=True)
     assert fast.sampler_backend(quick.sampler) in ("onnxruntime", "torch")
-    async_ex = WindowExecutor(policy, seed=3, fast=True)
+    async_ex = WindowExecutor(policy, seed=3, sampler=quick.sampler)  # shares the fast path
     for _ in range(3):
         want = eager.plan(obs, num_samples=2)
         np.testing.assert_allclose(quick.plan(obs, num_samples=2), want, atol=ATOL)
