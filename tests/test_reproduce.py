@@ -119,9 +119,10 @@ def test_two_trial_eval_of_each_task_prints_its_metrics_as_json(assets):
 
 def test_unrelated_instruction_is_refused_with_one_line(assets):
     res = subprocess.run(
-        [*CLI, "eval", "--task", "drum", "--method", "diff_control", "--trials", "1",
+        # (the duck: on the drum a sentence without a strike count is refused for that first)
+        [*CLI, "eval", "--task", "duck", "--method", "diff_control", "--trials", "1",
          "--instruction", "what is the weather", "--checkpoint",
-         str(assets / "checkpoints" / "drum" / "diff_control")],
+         str(assets / "checkpoints" / "duck" / "diff_control")],
         cwd=REPO, env=_env(assets), capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert res.returncode == 2, res.stderr[-2000:]
