@@ -157,6 +157,9 @@ class BidPolicy(Policy):
         weak: an earlier checkpoint of the same training run, the negative samples of forward
             contrast; None to use only the positive term.
         options: `BidOptions`.
+        samplers: (strong, weak) objects with the policies' `sample` contract that draw the
+            candidates instead of the policies themselves (`policy.fast.make_fast` gives BID
+            its fast samplers this way); None: the policies.
     """
 
     uses_history = True
@@ -164,7 +167,11 @@ class BidPolicy(Policy):
     options_class = BidOptions
 
     def __init__(
-        self, strong: Policy, weak: Policy | None = None, options: BidOptions | None = None
+        self,
+        strong: Policy,
+        weak: Policy | None = None,
+        options: BidOptions | None = None,
+        samplers: tuple | None = None,
     ) -> None:
         if isinstance(strong, PolicyConfig):
             raise ConfigError(
@@ -192,10 +199,16 @@ class BidPolicy(Policy):
                     )
         self.strong = strong
         self.weak = weak
+        self._samplers = samplers or (strong, weak)
         # The statistics of a BID policy are its Diffusion Policy's.
         self.action_normalizer = strong.action_normalizer
         self.state_normalizer = strong.state_normalizer
         self.last_decision: BidDecision | None = None
+
+    @property
+    def backend(self) -> str:
+        """What draws the candidates: "eager", or the fast samplers' backend."""
+        return getattr(self._samplers[0], "backend", "eager")
 
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         raise ConfigError("BID is training-free: train its Diffusion Policy instead.")
@@ -244,7 +257,7 @@ class BidPolicy(Policy):
         opts = self.options
         if prev_action is None and not opts.forward_contrast:
             # No history and no forward criterion: nothing to choose by.
-            windows = self.strong.sample(obs, 1, None, generator, **kwargs)
+            windows = self._samplers[0].sample(obs, 1, None, generator, **kwargs)
             b = windows.shape[0]
             order = torch.zeros(b, 1, dtype=torch.long)
             self.last_decision = BidDecision(
@@ -252,11 +265,11 @@ class BidPolicy(Policy):
             )
             return windows[:, 0]
         n = opts.candidates
-        candidates = self.strong.sample(obs, n, None, generator, **kwargs)
+        candidates = self._samplers[0].sample(obs, n, None, generator, **kwargs)
         b = candidates.shape[0]
         weak = None
         if opts.forward_contrast and self.weak is not None:
-            weak = self.weak.sample(obs, n, None, generator, **kwargs)
+            weak = self._samplers[1].sample(obs, n, None, generator, **kwargs)
         rows = torch.arange(b)[:, None]
         backward, weak_kept = None, weak
         if prev_action is None:

@@ -223,3 +223,24 @@ def test_the_app_runs_bid_on_the_tasks_diffusion_policy_with_its_early_checkpoin
     ex = load_executor("cosine", "bid")
     assert ex.policy.options.forward_contrast
     assert ex.policy.weak.checkpoint_meta["training_steps"] == 20
+
+
+def test_bid_can_draw_its_candidates_from_the_policies_fast_samplers():
+    from policy.fast import make_fast
+
+    strong, weak = tiny_policy(seed=1), tiny_policy(seed=2)
+    options = BidOptions(candidates=6, keep=3)
+    eager = BidPolicy(strong, weak, options)
+    samplers = tuple(make_fast(p, backend="torch") for p in (strong, weak))
+    fast = BidPolicy(strong, weak, options, samplers=samplers)
+    assert eager.backend == "eager" and fast.backend == "torch"
+    obs = {"state": np.array([0.2], dtype=np.float32)}
+    a, b = WindowExecutor(eager, seed=3), WindowExecutor(fast, seed=3)
+    for _ in range(3):  # the same windows up to float rounding, so the same decisions
+        assert np.allclose(a.act(obs), b.act(obs), atol=1e-4)
+        assert torch.equal(a.policy.last_decision.order, b.policy.last_decision.order)
+    # and the candidates are the samplers', not the policies' own
+    given = FixedSamples(np.stack([candidate([0.1] * 4), candidate([0.5] * 4)]))
+    policy = BidPolicy(strong, None, BidOptions(candidates=2, keep=2), samplers=(given, None))
+    chosen = policy.sample(OBS, prev_action=prev_window())[0, 0]
+    assert torch.equal(chosen, torch.as_tensor(candidate([0.1] * 4)))
