@@ -1,9 +1,9 @@
 """`diffcontrol collect`: record scripted-expert demonstrations into a zarr dataset.
 
-    diffcontrol collect --task duck --episodes 50 --out data/duck.zarr
+    diffcontrol collect --task duck --out data/duck.zarr
     diffcontrol collect --task drum --counts 1,2,3,4,5 --episodes 300 --out data/drum_counts.zarr
 
-Defaults follow the paper's Table I (50 duck, 150 drum episodes). Interrupted collections
+Defaults: 100 duck episodes (Table I has 50; docs/scenes.md says why more), 150 drum. Interrupted collections
 keep their whole episodes; running the same command again resumes them.
 """
 
@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--episodes",
         type=int,
         default=None,
-        help="episodes the dataset should hold (default: 50 duck, 150 drum)",
+        help="episodes the dataset should hold (default: 100 duck, 150 drum)",
     )
     parser.add_argument("--out", required=True, help="dataset path (a .zarr folder)")
     parser.add_argument(

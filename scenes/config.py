@@ -63,7 +63,10 @@ _CONFIGS = {
         max_episode_steps=150,
         control_hz=10.0,
         physics_hz=500.0,
-        default_episodes=50,
+        # Table I has 50; two strategies with half the episodes occluded leave about 12
+        # clear-view demonstrations per strategy at 50, so the shipped data has 100
+        # (docs/scenes.md).
+        default_episodes=100,
         instructions=(
             "scoop the duck out of the water",
             "lift the rubber duck out of the tank with the ladle",
