@@ -135,15 +135,26 @@ def checkpoint_fingerprint(task: str, method: str) -> dict:
     meta = read_checkpoint_config(path)
     key = f"{meta.get('saved_at')}|{meta.get('training_steps')}"
     weights = path / "model.safetensors"
-    return {
+    out = {
         "path": str(path),
         "saved_at": meta.get("saved_at"),
         "training_steps": meta.get("training_steps"),
         "dataset_fingerprint": meta.get("dataset_fingerprint"),
         "weights_dtype": meta.get("weights_dtype"),
         "weights_bytes": weights.stat().st_size if weights.exists() else None,
-        "fingerprint": hashlib.sha1(key.encode()).hexdigest()[:12],
     }
+    if method == "bid":
+        # BID's forward contrast is on exactly when its weak model is there: part of its identity.
+        from app.checkpoints import BID_WEAK_DIR
+
+        weak = path / BID_WEAK_DIR
+        out["weak_model"] = None
+        if weak.exists():
+            weak_meta = read_checkpoint_config(weak)
+            out["weak_model"] = {k: weak_meta.get(k) for k in ("saved_at", "training_steps")}
+            key += f"|weak:{weak_meta.get('saved_at')}|{weak_meta.get('training_steps')}"
+    out["fingerprint"] = hashlib.sha1(key.encode()).hexdigest()[:12]
+    return out
 
 
 def _cache_path(cache: Path, piece: Piece, seed: int, fingerprint: str) -> Path:
