@@ -16,7 +16,7 @@ import signal
 import sys
 import time
 
-TASKS = ("duck", "drum", "cosine")
+from app.catalogue import task_names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,8 +47,8 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
-    if args.task not in TASKS:
-        raise CliError(f"unknown task {args.task!r}; expected one of {', '.join(TASKS)}")
+    if args.task not in task_names():
+        raise CliError(f"unknown task {args.task!r}; expected one of {', '.join(task_names())}")
     if not 0 <= args.port <= 65535:
         raise CliError(f"--port should be between 0 and 65535, got {args.port}")
     if args.stream_hz < 0:
