@@ -65,17 +65,26 @@ def load_executor(
 
     Raises policy.errors.CheckpointError with the reason when it cannot be loaded.
     """
-    from policy.checkpoint import load_checkpoint
     from policy.runner import WindowExecutor
 
-    path = Path(checkpoint) if checkpoint is not None else checkpoint_dir(task, method)
-    if method == "bid":
-        from policy.bid import BidOptions, load_bid
-
-        weak = path / BID_WEAK_DIR
-        weak = weak if weak.exists() else None
-        options = BidOptions(forward_contrast=weak is not None)
-        policy = load_bid(path, weak, options, task=task, device=device)
-    else:
-        policy = load_checkpoint(path, method=method, task=task, device=device)
+    policy = load_policy(task, method, device=device, checkpoint=checkpoint)
     return WindowExecutor(policy, device=device, seed=seed, fast=fast)
+
+
+def load_policy(task: str, method: str, device: str = "cpu", checkpoint: str | Path | None = None):
+    """The policy of the shipped (or given) checkpoint; for `bid`, BID around the Diffusion
+    Policy checkpoint, with forward contrast against its `early/` if that is there.
+
+    Raises policy.errors.CheckpointError with the reason when it cannot be loaded.
+    """
+    from policy.checkpoint import load_checkpoint
+
+    path = Path(checkpoint) if checkpoint is not None else checkpoint_dir(task, method)
+    if method != "bid":
+        return load_checkpoint(path, method=method, task=task, device=device)
+    from policy.bid import BidOptions, load_bid
+
+    weak = path / BID_WEAK_DIR
+    weak = weak if weak.exists() else None
+    options = BidOptions(forward_contrast=weak is not None)
+    return load_bid(path, weak, options, task=task, device=device)
