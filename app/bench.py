@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 BATCHES = (1, 8, 32)
-ORDER = ("diffusion_policy", "diff_control", "image_bc", "bcz_lstm", "modattn")
+ORDER = ("diffusion_policy", "diff_control", "image_bc", "bcz_lstm", "modattn", "bid")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -174,11 +174,10 @@ def _obs(cfg):
 def load_policies(task: str) -> dict[str, object]:
     """method -> the shipped policy of `task`, in ORDER; methods without a checkpoint are left
     out."""
-    from app.checkpoints import available_methods, checkpoint_dir
-    from policy.checkpoint import load_checkpoint
+    from app.checkpoints import available_methods, load_policy
 
     usable = {m for m, why in available_methods(task).items() if why is None}
-    return {m: load_checkpoint(checkpoint_dir(task, m)) for m in ORDER if m in usable}
+    return {m: load_policy(task, m) for m in ORDER if m in usable}
 
 
 def first_calls(policies: dict, obs: dict) -> tuple[dict, list[dict]]:

@@ -734,8 +734,15 @@ def make_fast(policy, backend: str = "auto", threads: int | None = None, cache_d
     neither can be built (onnxruntime missing for a baseline, an export that fails), the policy
     itself is returned, eager, and a warning says so once per reason.
     """
+    from policy.bid import BidPolicy
     from policy.diffusion_policy import DiffusionPolicy
 
+    if isinstance(policy, BidPolicy):  # BID's candidates come from its policies' fast samplers
+        strong, weak = (
+            None if p is None else make_fast(p, backend, threads, cache_dir)
+            for p in (policy.strong, policy.weak)
+        )
+        return BidPolicy(policy.strong, policy.weak, policy.options, samplers=(strong, weak))
     try:
         if isinstance(policy, DiffusionPolicy):
             return FastSampler(policy, backend=backend, threads=threads, cache_dir=cache_dir)
