@@ -61,6 +61,12 @@ def run(args: argparse.Namespace) -> int:
     from policy.registry import build_policy
     from policy.train import distributed_context, resolve_device, seed_everything, train
 
+    if args.method == "bid":
+        raise CliError(
+            "bid is training-free: it decodes the task's Diffusion Policy (train --method "
+            "diffusion_policy; an earlier checkpoint of that run in <checkpoint>/early/ is its "
+            "weak model)."
+        )
     try:
         preset(args.task, args.method)
     except ValueError as exc:
