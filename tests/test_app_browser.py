@@ -105,7 +105,8 @@ def test_the_page_opens_on_diff_control_with_compare_and_an_instruction(app, pag
     panel = app.panel
     assert by_handle(page, panel.policy).input_value() == "Diff-Control"
     assert by_handle(page, panel.compare).is_checked()
-    assert by_handle(page, panel.instruction).input_value() == "scoop the duck out of the water"
+    instruction = row(page, "Instruction").locator("input")
+    assert instruction.input_value() == "scoop the duck out of the water"
     assert by_handle(page, panel.view).input_value() == "Close-up (side)"
     # The tab's camera is where the View says (a new tab gets the selected view too).
     client = next(iter(app.server.get_clients().values()))
@@ -160,6 +161,8 @@ def test_the_plot_receives_the_sampled_windows_during_a_run(app, page):
 
 
 def test_typing_an_instruction_and_pressing_run_starts_a_run(app, page):
+    # The scripted expert: the untrained stand-in policies could end a run at once.
+    app.panel.policy.value = "Expert"
     box = row(page, "Instruction").locator("input")
     box.fill("scoop the duck out of the water")
     box.press("Enter")
@@ -285,6 +288,7 @@ def test_dragging_the_duck_gizmo_moves_the_duck(app, page):
 def test_two_tabs_watch_and_drive_the_same_simulation(app, page):
     """A second tab joins the running server, its panel edits reach the first tab, and closing
     it leaves the server and the first tab working."""
+    app.panel.policy.value = "Expert"
     # Another window of the same browser (its own context, as a second user would have).
     second = page.context.browser.new_page(viewport=VIEWPORT)
     second.set_default_timeout(180_000)

@@ -67,6 +67,7 @@ class Frame:
     Attributes:
         seq: increases by one per published frame.
         world: increases when the scene is rebuilt (a task change): the view redraws the world.
+        episode: the episode's seed (a Reset changes it; the cameras aim at the new world).
         task, method: the task and the policy that runs (or will run at the next Run).
         status: idle, running, paused, success, failed: <why>, error: <what>.
         message: one line for the panel.
@@ -99,6 +100,7 @@ class Frame:
     method: str
     status: str
     message: str
+    episode: int = 0
     hint: str = ""
     steps: int = 0
     elapsed: float = 0.0

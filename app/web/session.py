@@ -360,6 +360,7 @@ class Session:
         self.frame = Frame(
             seq=self._seq,
             world=self.world,
+            episode=self.seed,
             task=self.task,
             method=method,
             status=self.status,

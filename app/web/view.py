@@ -68,6 +68,7 @@ class DemoView:
         self._workspace: np.ndarray | None = None
         self._target: np.ndarray | None = None
         self._path_key: tuple | None = None
+        self._aimed: tuple | None = None
         self._lock = threading.Lock()
         self.frames_drawn = 0
         self.last_frame: Frame | None = None
@@ -114,11 +115,10 @@ class DemoView:
             if self.scene is not None and frame.xpos is not None:
                 self.scene.update_poses(frame.xpos, frame.xquat)
             if frame.workspace is not None and frame.target is not None:
-                # Aim at the task when it appears, and again when a Reset moved it.
-                moved = self._target is None or (
-                    frame.steps == 0 and np.linalg.norm(frame.target - self._target) > 0.02
-                )
-                if moved:
+                # Aim at the task when it appears and at each new episode (a drag does not
+                # move the cameras).
+                if (frame.world, frame.episode) != self._aimed:
+                    self._aimed = (frame.world, frame.episode)
                     self._workspace, self._target = frame.workspace, np.array(frame.target)
                     self.apply_view()
             if frame.duck_pos is not None:
