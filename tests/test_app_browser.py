@@ -255,8 +255,12 @@ def test_dragging_the_duck_gizmo_moves_the_duck(app, page):
     # Look down at the duck from the far side of the tank (the arm is behind it), close by
     # so the gizmo is large on screen.
     eye = start + np.array([0.4, 0.0, 0.4])
-    client.camera.look_at = start
-    client.camera.position = eye
+    # Twice: a camera report the page sent before the first move (the Reset aimed the cameras
+    # at the new episode) can arrive after it and put the server's record back.
+    for _ in range(2):
+        client.camera.look_at = start
+        client.camera.position = eye
+        time.sleep(3)
     wait_for(
         lambda: np.linalg.norm(np.asarray(client.camera.position) - eye) < 1e-3,
         what="the browser camera to move",
@@ -275,6 +279,7 @@ def test_dragging_the_duck_gizmo_moves_the_duck(app, page):
         )
         time.sleep(0.1)
     page.mouse.up()
+    page.screenshot(path=str(ARTIFACTS / "drag.png"))
     wait_for(
         lambda: duck_position(env)[1] > start[1] + 0.02,
         timeout=120,
