@@ -247,7 +247,6 @@ class TaskInfo:
         return scenes.expert(env)
 
 
-
 def _robot_dataset(*args) -> tuple:
     from app.datasets import robot_dataset
 

@@ -157,7 +157,10 @@ class DrumEnv(ArmTaskEnv):
         resting = np.linalg.norm(self.tcp_velocity()) < REST_SPEED
         target = self.target_hits
         success = (
-            hits == target and not self.counter.active and self.counter.quiet_for >= REST_TIME and resting
+            hits == target
+            and not self.counter.active
+            and self.counter.quiet_for >= REST_TIME
+            and resting
         )
         # "fourth hit" for the three-strike task, as before counts existed
         failure = f"{_ORDINALS[target]} hit" if hits > target else ""

@@ -119,11 +119,11 @@ def test_drum_counts_strikes_not_bounces(drum):
         try:
             down = hover.copy()
             down[2] = head[2] + STICK_TIP_RADIUS - 0.025  # hard enough to bounce
-            for _ in range(strikes):
-                for action in (down, hover, hover, hover):
-                    _, _, terminated, _, info = drum.step(action)
-            for _ in range(5):
-                _, _, terminated, _, info = drum.step(hover)
+            actions = [down, hover, hover, hover] * strikes + [hover] * 5
+            for action in actions:
+                _, _, terminated, _, info = drum.step(action)
+                if terminated:  # the fourth hit ends the episode; the env refuses more steps
+                    break
         finally:
             u._after_physics_step = original
         assert info["hits"] == strikes
