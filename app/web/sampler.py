@@ -68,6 +68,7 @@ class OverlaySampler:
     def __init__(self, make_executor: Callable | None = None) -> None:
         self._make_executor = make_executor or _stateless_executor
         self._executors: dict[int, Any] = {}
+        self._seed = 0
         self._cond = threading.Condition()
         self._jobs: dict[str, Callable[[], None]] = {}
         self._result: tuple[int, Plan] | None = None
@@ -81,6 +82,17 @@ class OverlaySampler:
     def request(self, request: OverlayRequest) -> None:
         """Sample for `request` when the worker is free (replacing an older overlay job)."""
         self.submit("overlay", lambda: self._sample(request))
+
+    def reseed(self, seed: int) -> None:
+        """Seed the extra samples' generators (at each Run: the same episode seed gives the
+        same drawn windows). Queued on the worker, before any overlay of the new run."""
+
+        def job() -> None:
+            self._seed = int(seed)
+            for executor in self._executors.values():
+                executor.reset(seed=self._seed)
+
+        self.submit("reseed", job)
 
     def take(self) -> tuple[int, Plan] | None:
         """The newest finished (run id, complete plan), once; None if there is none."""
@@ -127,6 +139,7 @@ class OverlaySampler:
         executor = self._executors.get(key)
         if executor is None:
             executor = self._make_executor(source)
+            executor.reset(seed=self._seed)
             self._executors[key] = executor
         return executor
 
@@ -175,4 +188,4 @@ def _stateless_executor(source):
     means "no history", as at an episode start."""
     from policy.runner import WindowExecutor
 
-    return WindowExecutor(source.policy, device=source.device)
+    return WindowExecutor(source.policy, device=source.device, seed=0)

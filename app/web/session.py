@@ -519,6 +519,7 @@ class Session:
         self._refresh_image()
         self.path = [np.asarray(self.info["ee_pos"], dtype=float)]
         self._run_ids += 1
+        self.sampler.reseed(self.seed)
         self.run = _Run(id=self._run_ids, method=method, episode=episode, executor=executor)
         self.status = "running"
         self.message = f"{METHOD_LABELS[method]} is running."
