@@ -155,7 +155,7 @@ def _strike_count(args: argparse.Namespace) -> int | None:
 
 
 def _check_instruction(task: str, text: str) -> None:
-    from app.web.instructions import check_instruction
+    from app.instructions import check_instruction
     from policy.language import get_text_encoder
     from scenes import task_config
 

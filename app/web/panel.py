@@ -19,8 +19,8 @@ import threading
 import numpy as np
 import viser
 
+from app.instructions import check_instruction
 from app.web.frame import Frame, Plan
-from app.web.instructions import check_instruction
 from app.web.overlays import EXECUTED_COLOR, PREVIOUS_COLOR, color_name
 from app.web.plot import WindowPlot
 from app.web.policies import LABEL_METHODS, METHOD_LABELS, compare_partner
