@@ -47,11 +47,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "run there from step 0 instead of resuming it",
     )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument(
+        "--keep-step",
+        type=int,
+        action="append",
+        default=[],
+        metavar="N",
+        help="also keep step N's checkpoint in OUT/step_N (diff_control: in OUT/base/step_N, "
+        "the base's), e.g. BID's weak model; repeatable",
+    )
     p.add_argument("--half", action="store_true", help="store float16 weights (half the size)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
     from pathlib import Path
 
     from app.datasets import build_dataset
@@ -113,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
             train(
                 base,
                 dataset,
-                train_cfg,
+                dataclasses.replace(train_cfg, keep_steps=tuple(args.keep_step)),
                 out / "base",
                 device,
                 progress=not args.no_progress,
@@ -131,6 +141,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         policy = fit(build_policy(config))
         meta = dict(data_meta)
+    if args.method != "diff_control":
+        train_cfg = dataclasses.replace(train_cfg, keep_steps=tuple(args.keep_step))
     summary = train(
         policy,
         dataset,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -68,6 +69,8 @@ class TrainConfig:
         log_every: steps between lines of train_log.jsonl.
         seed: seeds initial noise, batch order and diffusion noise.
         half_weights: store the inference checkpoint in float16.
+        keep_steps: steps whose inference checkpoint is also kept, in `<out>/step_<N>/`
+            (for example BID's weak model, an earlier checkpoint of the same run).
     """
 
     steps: int = 2000
@@ -81,6 +84,7 @@ class TrainConfig:
     log_every: int = 25
     seed: int = 0
     half_weights: bool = False
+    keep_steps: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
@@ -90,6 +94,11 @@ class TrainConfig:
                 )
         if self.lr <= 0:
             raise ConfigError(f"`lr` should be positive. Got lr={self.lr}.")
+        for keep in self.keep_steps:
+            if not 1 <= keep <= self.steps:
+                raise ConfigError(
+                    f"A kept step should be between 1 and steps={self.steps}. Got {keep}."
+                )
 
 
 def seed_everything(seed: int) -> None:
@@ -256,7 +265,8 @@ def train(
                             )
                             + "\n"
                         )
-                if step % config.checkpoint_every == 0 or step == config.steps:
+                keep = step in config.keep_steps
+                if step % config.checkpoint_every == 0 or step == config.steps or keep:
                     if rank == 0:
                         _save(
                             out_dir,
@@ -270,6 +280,8 @@ def train(
                             config,
                             meta,
                         )
+                        if keep:
+                            _keep(out_dir, step)
                     if world > 1:
                         torch.distributed.barrier()
     finally:
@@ -310,6 +322,14 @@ def _save(out_dir, policy, optimizer, schedule, ema, params, step, dataset, conf
         if ema is not None:
             ema.restore(params)
     os.replace(tmp, out_dir / STATE_FILE)
+
+
+def _keep(out_dir: Path, step: int) -> None:
+    """Copy the inference checkpoint just written into `<out_dir>/step_<step>/`."""
+    kept = out_dir / f"step_{step}"
+    kept.mkdir(exist_ok=True)
+    for name in (CONFIG_FILE, WEIGHTS_FILE):
+        shutil.copy2(out_dir / name, kept / name)
 
 
 def _same_config(recorded: dict | None, config: PolicyConfig) -> bool:

@@ -259,3 +259,28 @@ def test_train_cli_refuses_a_shipped_checkpoint_copy_in_one_line(tmp_path, capsy
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--overwrite" in err, err
     assert read_checkpoint_config(copy)["training_steps"] == steps
+
+
+def test_a_kept_step_is_the_checkpoint_of_that_step_and_does_not_change_the_run(tmp_path):
+    ds = toy_dataset()
+    plain = tiny_policy(seed=0)
+    train(plain, ds, TrainConfig(**CFG), tmp_path / "plain", progress=False)
+    kept = tiny_policy(seed=0)
+    train(kept, ds, TrainConfig(**CFG, keep_steps=(7,)), tmp_path / "kept", progress=False)
+    early = load_checkpoint(tmp_path / "kept" / "step_7")
+    assert early.checkpoint_meta["training_steps"] == 7
+    final = load_checkpoint(tmp_path / "kept")
+    assert final.checkpoint_meta["training_steps"] == 20
+    for (k, a), b in zip(plain.state_dict().items(), kept.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k  # keeping a step takes nothing from the run
+    assert any(
+        not torch.equal(a, b)
+        for a, b in zip(early.state_dict().values(), final.state_dict().values(), strict=True)
+    )
+
+
+def test_a_kept_step_outside_the_run_is_refused():
+    from policy.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="between 1 and steps=20"):
+        TrainConfig(**CFG, keep_steps=(21,))
