@@ -174,6 +174,8 @@ class EvalRequest:
         count: drum: the strikes every trial asks for (1-5; None: the env's default, 3),
             each trial's instruction drawn from that count's paraphrases unless `instruction`
             is given (whose count it must be: `app.evaluate` reads it from the text).
+        held_out: drum: draw each trial's instruction from the phrasings no demonstration
+            uses (`scenes.drum_instructions.HELD_OUT_INSTRUCTIONS`).
     """
 
     trials: int = 25
@@ -186,6 +188,7 @@ class EvalRequest:
     progress: bool = True
     video_dir: str | None = None
     count: int | None = None
+    held_out: bool = False
 
 
 # ---- tasks -----------------------------------------------------------------------------------
@@ -264,6 +267,10 @@ def _check_robot(info: TaskInfo, req: EvalRequest) -> None:
         raise ValueError(f"--move-duck applies to the duck task, not {info.name}.")
     if req.count is not None and info.name != "drum":
         raise ValueError(f"--count (strikes) applies to the drum task, not {info.name}.")
+    if req.held_out and info.name != "drum":
+        raise ValueError(f"--held-out (phrasings) applies to the drum task, not {info.name}.")
+    if req.held_out and req.instruction is not None:
+        raise ValueError("--held-out draws each trial's instruction; it excludes --instruction.")
 
 
 def _evaluate_robot(info: TaskInfo, executor, req: EvalRequest) -> dict:
@@ -278,6 +285,8 @@ def _check_cosine(info: TaskInfo, req: EvalRequest) -> None:
             "--occlude, --move-duck, --instruction, --count and --video apply to duck and drum, "
             "not cosine."
         )
+    if req.held_out:
+        raise ValueError("--held-out applies to the drum, not cosine.")
 
 
 def _evaluate_cosine(info: TaskInfo, executor, req: EvalRequest) -> dict:

@@ -323,7 +323,8 @@ class Episode:
         env: a task env from `scenes.make` (duck or drum).
         driver: a `PolicyDriver` or `ExpertDriver`.
         seed: the env's reset seed and the driver's sampling seed.
-        instruction: the text the policy is given (default: the episode's own).
+        instruction: the text the policy is given (default: the episode's own); the env's
+            reset reads it too (the drum takes its strike count from it).
         encoder: the sentence encoder (default: `policy.language.get_text_encoder()`, loaded
             only if the driver reads language).
         perturbations: the schedule, `Occlude` and `MoveDuck` items.
@@ -355,7 +356,9 @@ class Episode:
         self.render_every_step = bool(render_every_step)
         self._occlusions = [p for p in self.perturbations if isinstance(p, Occlude)]
         self._scheduled_occlusion = bool(self._occlusions)
-        self.obs, self.info = env.reset(seed=self.seed)
+        # A given instruction is the episode's (on the drum it also sets the strike count).
+        options = None if instruction is None else {"instruction": instruction}
+        self.obs, self.info = env.reset(seed=self.seed, options=options)
         self.unwrapped.set_occluded(False)
         self.instruction = instruction or self.unwrapped.instruction
         self.lang = None

@@ -62,6 +62,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "trial's instruction is drawn from that count's paraphrases",
     )
     p.add_argument(
+        "--held-out",
+        action="store_true",
+        help="drum: draw each trial's instruction from the phrasings no demonstration uses",
+    )
+    p.add_argument(
         "--denoising-steps",
         type=int,
         help="inference steps of the diffusion methods (default: the checkpoint's)",
@@ -103,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         video_dir=args.video,
         count=_strike_count(args),
+        held_out=args.held_out,
     )
     try:
         info.check_request(info, request)

@@ -60,6 +60,8 @@ def evaluate_task(
     driver = PolicyDriver(executor, SamplerSettings(denoising_steps=request.denoising_steps))
     # the drum's strike count (scenes.make's target_hits); none: the env's default, 3
     options = {} if request.count is None else {"target_hits": request.count}
+    if request.held_out:
+        options["phrasings"] = "held_out"
     perturbations = protocol.perturbations(occlude=request.occlude, move_duck=request.move_duck)
     seeds = protocol.seeds(request.seed, request.trials)
     desc = f"eval {executor.method} on {task_name}"
@@ -91,6 +93,8 @@ def evaluate_task(
     metrics["duck_moved_at_step"] = protocol.move_duck_at_step if request.move_duck else None
     if request.count is not None:
         metrics["target_hits"] = request.count
+    if request.held_out:
+        metrics["phrasings"] = "held_out"
     if request.move_duck:
         moves = [p for r in results for p in r.perturbations if p["kind"] == "move_duck"]
         metrics["duck_moves_cm"] = [

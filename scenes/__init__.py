@@ -46,11 +46,12 @@ def make(task: str, image_size: int = 96, **options: Any) -> gymnasium.Env:
         image_size: side of the square camera image (96 by default, 224 as in the paper).
         **options: `camera=False` skips rendering (all-zero images);
             `render_mode="rgb_array"` makes `env.render()` return the camera image;
-            drum only: `target_hits=N` asks for N strikes (1-5, default 3) in every episode.
+            drum only: `target_hits=N` asks for N strikes (1-5, default 3) in every episode,
+            `phrasings="held_out"` draws instructions from the phrasings no demonstration uses.
     """
     if task not in ENV_IDS:
         raise SceneError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
-    allowed = {"camera", "render_mode"} | ({"target_hits"} if task == "drum" else set())
+    allowed = {"camera", "render_mode"} | ({"target_hits", "phrasings"} if task == "drum" else set())
     unknown = set(options) - allowed
     if unknown:
         raise SceneError(

@@ -147,6 +147,9 @@ class ArmTaskEnv(gymnasium.Env):
         self._reset_task(rng)
         choices = self._instruction_choices()
         self.instruction = choices[int(rng.integers(len(choices)))]
+        given = (options or {}).get("instruction")
+        if given is not None:  # drawn all the same, so the seed draws the same scene
+            self.instruction = str(given)
         # The scripted expert draws its own per-episode variation from this seed.
         self.episode_seed = int(rng.integers(2**31))
         self.episode_id += 1

@@ -18,7 +18,15 @@ import numpy as np
 
 from scenes.arm_env import ArmTaskEnv
 from scenes.drum_counter import HitCounter
-from scenes.drum_instructions import DEFAULT_COUNT, TRAINING_INSTRUCTIONS, check_count
+from scenes.drum_instructions import (
+    DEFAULT_COUNT,
+    HELD_OUT_INSTRUCTIONS,
+    TRAINING_INSTRUCTIONS,
+    CountError,
+    check_count,
+    parse_hit_count,
+)
+from scenes.errors import SceneError
 from scenes.tools import drumstick
 from scenes.world import CameraPose, build_world
 
@@ -27,6 +35,9 @@ DRUM_HEIGHT = 0.14  # height of the head's top surface above the table (m)
 # Drum centre is drawn uniformly from this box each episode (x, y in metres).
 DRUM_REGION = np.array([[0.46, -0.10], [0.58, 0.10]])
 TARGET_HITS = DEFAULT_COUNT  # hits asked for when neither the env nor the reset names a count
+#: The instruction sets an episode's instruction is drawn from: the ones the demonstrations
+#: were recorded with, or the phrasings no demonstration uses (`DrumEnv(phrasings=...)`).
+PHRASINGS = {"training": TRAINING_INSTRUCTIONS, "held_out": HELD_OUT_INSTRUCTIONS}
 REST_TIME = 2.5  # s without touching the head, arm still, after the last hit
 REST_SPEED = 0.02  # m/s: the TCP counts as resting below this speed
 CAMERA = CameraPose(pos=(0.98, -0.62, 0.52), lookat=(0.52, 0.0, 0.2))
@@ -94,6 +105,8 @@ class DrumEnv(ArmTaskEnv):
     Args:
         target_hits: strikes asked for in every episode (1-5; default 3), unless a reset's
             `options={"target_hits": N}` asks for another count in that episode.
+        phrasings: "training" (default) or "held_out": which paraphrases of the count an
+            episode's instruction is drawn from.
 
     Reward: 1 on the step that succeeds, 0 otherwise.
     """
@@ -109,7 +122,13 @@ class DrumEnv(ArmTaskEnv):
         camera: bool = True,
         render_mode: str | None = None,
         target_hits: int = TARGET_HITS,
+        phrasings: str = "training",
     ) -> None:
+        if phrasings not in PHRASINGS:
+            raise SceneError(
+                f"Unknown phrasings {phrasings!r}; expected one of {', '.join(PHRASINGS)}."
+            )
+        self.phrasings = PHRASINGS[phrasings]
         self.default_target_hits = check_count(target_hits)
         self.target_hits = self.default_target_hits
         super().__init__(image_size=image_size, camera=camera, render_mode=render_mode)
@@ -131,13 +150,25 @@ class DrumEnv(ArmTaskEnv):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """As gymnasium's; `options={"target_hits": N}` asks for N strikes in this episode
-        (the env's count otherwise). The count does not change the scene a seed draws."""
-        count = (options or {}).get("target_hits")
-        self.target_hits = self.default_target_hits if count is None else check_count(count)
+        (the env's count otherwise), `options={"instruction": text}` gives the episode that
+        text and the count it names (`parse_hit_count`; both given must agree). The count does
+        not change the scene a seed draws."""
+        options = options or {}
+        count = options.get("target_hits")
+        count = None if count is None else check_count(count)
+        if options.get("instruction") is not None:
+            said = parse_hit_count(str(options["instruction"]))
+            if count is not None and said != count:
+                raise CountError(
+                    f"target_hits={count} and the instruction {options['instruction']!r} "
+                    f"({said} strikes) disagree."
+                )
+            count = said
+        self.target_hits = self.default_target_hits if count is None else count
         return super().reset(seed=seed, options=options)
 
     def _instruction_choices(self) -> tuple[str, ...]:
-        return TRAINING_INSTRUCTIONS[self.target_hits]
+        return self.phrasings[self.target_hits]
 
     def _reset_task(self, rng: np.random.Generator) -> None:
         xy = rng.uniform(DRUM_REGION[0], DRUM_REGION[1])

@@ -147,6 +147,33 @@ def test_a_reset_option_asks_for_one_episode_and_the_env_option_for_all(drum):
         env.close()
 
 
+def test_an_instruction_given_at_reset_is_the_episodes_and_sets_its_count(drum):
+    _, plain = drum.reset(seed=4)
+    pose = drum.unwrapped.ee_pose().copy()
+    _, info = drum.reset(seed=4, options={"instruction": "give the drum two hits"})
+    assert info["target_hits"] == 2
+    assert drum.unwrapped.instruction == "give the drum two hits"
+    np.testing.assert_array_equal(drum.unwrapped.ee_pose(), pose)  # the same scene
+    with pytest.raises(CountError, match="disagree"):
+        drum.reset(seed=4, options={"instruction": "hit it twice", "target_hits": 3})
+    with pytest.raises(CountError, match="counts understood|No number"):
+        drum.reset(seed=4, options={"instruction": "play the drum"})
+
+
+def test_held_out_phrasings_are_drawn_only_from_the_held_out_set():
+    env = scenes.make("drum", camera=False, target_hits=4, phrasings="held_out")
+    try:
+        drawn = set()
+        for seed in range(12):
+            env.reset(seed=seed)
+            drawn.add(env.unwrapped.instruction)
+        assert drawn <= set(HELD_OUT_INSTRUCTIONS[4]) and len(drawn) > 1
+    finally:
+        env.close()
+    with pytest.raises(SceneError, match="Unknown phrasings"):
+        scenes.make("drum", camera=False, phrasings="mine")
+
+
 @pytest.mark.parametrize("bad", [0, 6, 2.5, True, "3"])
 def test_an_impossible_count_is_refused_at_make_and_at_reset(drum, bad):
     with pytest.raises(CountError, match="integer from 1 to 5"):
@@ -312,6 +339,7 @@ def cli(*args):
         ),
         (("eval", "--task", "drum", "--instruction", "play the drum"), "No number of strikes"),
         (("eval", "--task", "duck", "--count", "2"), "applies to the drum"),
+        (("eval", "--task", "duck", "--held-out"), "applies to the drum"),
         (("collect", "--task", "drum", "--counts", "1,9"), "from 1 to 5"),
         (("collect", "--task", "duck", "--counts", "2"), "applies to the drum"),
     ],

@@ -89,7 +89,7 @@ class FakeArmEnv:
     def _info(self):
         return {"success": False, "sim_time": 0.1 * self.steps, "failure": ""}
 
-    def reset(self, seed=None):
+    def reset(self, seed=None, options=None):  # gymnasium's signature
         self.steps = 0
         self.actions.clear()
         self.rendered.clear()
