@@ -10,14 +10,15 @@ instruction that works:
   next to the sentence it negates, and the policy would do exactly what was forbidden;
 - text closer to a goal the task contradicts than to any trained instruction ("drown the
   duck" scores 0.83 against "scoop the duck out of the water");
-- a count the policy cannot honour ("hit the drum nineteen times": the drum policy was
-  trained on exactly three strikes and strikes three times whatever the number).
+- a count the task's policies cannot honour, or none where the task needs one ("hit the drum
+  nineteen times", "play the drum": the drum's policies were trained on one to five strikes,
+  and the count in the text is the count they strike).
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,13 +108,43 @@ def counts_in(text: str) -> list[int]:
     return out
 
 
+def _understood(counts: tuple[int, ...]) -> str:
+    if len(counts) == 1:
+        return f"exactly {counts[0]}"
+    return ", ".join(str(n) for n in counts[:-1]) + f" or {counts[-1]}"
+
+
+def _count_refusal(text: str, counts: tuple[int, ...], read_count) -> str | None:
+    """Why the count in `text` cannot drive the policy, or None if it names one of `counts`."""
+    understood = f"the policy was trained on {_understood(counts)}"
+    if _VAGUE_COUNT.search(text):
+        return f"Say how many: {understood}; it cannot honour that count."
+    named = sorted(set(counts_in(text)))
+    outside = [n for n in named if n not in counts]
+    if outside:
+        return f"The count is out of reach: {understood}; it cannot honour {outside[0]}."
+    if read_count is not None:
+        try:
+            said = read_count(text)
+        except ValueError as exc:
+            return str(exc)
+    elif len(named) == 1:
+        said = named[0]
+    else:
+        return f"Say one count: {understood}."
+    if said not in counts:
+        return f"The count is out of reach: {understood}; it cannot honour {said}."
+    return None
+
+
 def check_instruction(
     text: str,
     trained: Sequence[str],
     encoder,
     threshold: float = SIMILARITY_THRESHOLD,
     max_chars: int = MAX_CHARS,
-    count: int | None = None,
+    counts: Sequence[int] | None = None,
+    read_count: Callable[[str], int] | None = None,
     contrary: Sequence[str] = (),
 ) -> InstructionCheck:
     """Embed `text` and compare it with the task's trained instructions.
@@ -122,7 +153,11 @@ def check_instruction(
         text: what the person typed.
         trained: the task's instruction paraphrases; the first is named as one that works.
         encoder: has `encode(list[str]) -> (N, L)` unit-norm rows.
-        count: the only count the policy honours (the drum's 3); None: counts not checked.
+        counts: the counts the task's policies honour (the drum's strikes); the text must
+            name exactly one of them. None: counts not checked.
+        read_count: the task's own reading of the count (`scenes.drum_instructions.
+            parse_hit_count`), which raises `ValueError` with a sentence; by default the
+            numbers `counts_in` finds.
         contrary: goals the task contradicts ("drown the duck"); text nearer one of them
             than to every trained instruction is refused.
     """
@@ -143,14 +178,6 @@ def check_instruction(
             "The policy cannot follow a negation (it would do what the sentence forbids); "
             "say what it should do." + try_this,
         )
-    if count is not None:
-        asked = [n for n in counts_in(text) if n != count]
-        if asked or _VAGUE_COUNT.search(text):
-            what = f"{asked[0]}" if asked else "that count"
-            return InstructionCheck(
-                False,
-                f"The policy was trained on exactly {count}; it cannot honour {what}." + try_this,
-            )
     vectors = encoder.encode([text, *trained, *contrary])
     query = vectors[0]
     similarities = vectors[1 : 1 + len(trained)] @ query
@@ -178,6 +205,10 @@ def check_instruction(
                 nearest,
                 similarity,
             )
+    if counts is not None:  # about the task: now the count it names must be one trained
+        refusal = _count_refusal(text, tuple(counts), read_count)
+        if refusal is not None:
+            return InstructionCheck(False, refusal + try_this, nearest, similarity)
     return InstructionCheck(
         True,
         f"Nearest trained instruction: \u201c{nearest}\u201d (similarity {similarity:.2f}).",

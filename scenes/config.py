@@ -31,9 +31,10 @@ class TaskConfig:
         physics_hz: rate of the MuJoCo step (500 Hz).
         default_episodes: how many expert demonstrations `diffcontrol collect` records
             (the paper's Table I: 50 duck, 150 drum).
-        instructions: the natural-language paraphrases, one drawn per episode. The drum's
-            are those of its default count (three strikes); every count's, and the held-out
-            phrasings, are in `scenes/drum_instructions.py`.
+        instructions: the natural-language paraphrases the demonstrations are recorded
+            with. The drum's are every count's, its default count's (three strikes) first;
+            an episode draws from its own count's (`scenes/drum_instructions.py`, with the
+            held-out phrasings).
     """
 
     task: str
@@ -88,7 +89,8 @@ _CONFIGS = {
         control_hz=10.0,
         physics_hz=500.0,
         default_episodes=150,
-        instructions=DRUM_INSTRUCTIONS[DEFAULT_COUNT],
+        instructions=DRUM_INSTRUCTIONS[DEFAULT_COUNT]
+        + tuple(t for n, texts in DRUM_INSTRUCTIONS.items() if n != DEFAULT_COUNT for t in texts),
     ),
 }
 

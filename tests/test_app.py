@@ -348,7 +348,8 @@ def test_counts_the_policy_cannot_honour_are_refused(app):
     for text, says in (
         ("hit the drum nineteen times", "cannot honour 19"),
         ("do not hit the drum", "negation"),
-        ("hit the drum twice", "cannot honour 2"),
+        ("play the drum", "No number of strikes"),
+        ("hit the drum a few times", "Say how many"),
     ):
         panel.instruction.value = text
         click(panel.run)

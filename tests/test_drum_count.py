@@ -353,3 +353,66 @@ def test_the_command_line_refuses_bad_counts_in_one_line(args, message, tmp_path
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "out.zarr").exists()
+
+
+# ---- the instruction gate ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def gate():
+    from app.instructions import check_instruction
+    from app.web.tasks import TASKS
+    from policy.language import get_text_encoder
+
+    view, encoder = TASKS["drum"], get_text_encoder()
+    trained = scenes.task_config("drum").instructions
+
+    def check(text, counts=view.counts):
+        return check_instruction(
+            text, trained, encoder, counts=counts, read_count=view.read_count,
+            contrary=view.contrary,
+        )  # fmt: skip
+
+    return check
+
+
+@pytest.mark.parametrize("count", COUNTS)
+def test_the_gate_lets_every_trained_and_held_out_count_through(gate, count):
+    for text in (TRAINING_INSTRUCTIONS[count][0], *HELD_OUT_INSTRUCTIONS[count]):
+        verdict = gate(text)
+        assert verdict.ok, (text, verdict.message)
+        assert parse_hit_count(text) == count
+
+
+@pytest.mark.parametrize(
+    "text,says",
+    [
+        ("hit the drum nineteen times", "cannot honour 19"),
+        ("hit the drum six times", "cannot honour 6"),
+        ("play the drum", "No number of strikes"),
+        ("hit the drum a few times", "Say how many"),
+        ("hit it once and then twice", "more than one count"),
+        ("scoop the duck out of the water", "does not sound like this task"),
+        ("what is the weather like", "does not sound like this task"),
+    ],
+)
+def test_the_gate_refuses_counts_it_cannot_read_and_other_tasks(gate, text, says):
+    verdict = gate(text)
+    assert not verdict.ok and says in verdict.message, verdict.message
+    assert "Try \u201chit the drum three times\u201d" in verdict.message
+
+
+def test_a_gate_for_policies_trained_on_three_refuses_two(gate):
+    verdict = gate("hit the drum twice", counts=(3,))
+    assert not verdict.ok and "trained on exactly 3" in verdict.message
+
+
+def test_the_demo_explains_a_failure_against_the_count_asked():
+    from app.web.tasks import failure_reason
+
+    assert failure_reason("drum", {"hits": 3, "target_hits": 2}, False) == (
+        "3 hits: one more than the 2 asked for"
+    )
+    assert failure_reason("drum", {"hits": 4, "target_hits": 5}, True) == (
+        "time is up at 4 of 5 hits"
+    )

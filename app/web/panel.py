@@ -215,7 +215,8 @@ class Panel:
                 self.instruction.value,
                 self._instructions(task),
                 self.encoder(),
-                count=TASKS[task].count,
+                counts=TASKS[task].counts,
+                read_count=TASKS[task].read_count,
                 contrary=TASKS[task].contrary,
             )
         except Exception as exc:  # the encoder could not load: say so, keep the server up

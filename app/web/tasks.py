@@ -14,11 +14,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scenes.drum_instructions import COUNTS, DEFAULT_COUNT, parse_hit_count
+
 #: A drum window "strikes" if the tool tip goes below this height above the head (m); the
 #: hover pose between strikes is 7-10 cm above it (scripts/drum_picture.py uses the same).
 STRIKE_ABOVE_HEAD = 0.04
-#: Hits the drum task asks for.
-TARGET_HITS = 3
+#: Hits the drum task asks for when the instruction names no count (Table II's three).
+TARGET_HITS = DEFAULT_COUNT
 
 
 @dataclass(frozen=True)
@@ -49,8 +51,9 @@ class TaskView:
         plot_values: `(windows (N, W, A), target (3,) or None) -> (N, W)` values plotted.
         reference: (value, label) of a horizontal reference line in the plot, or None.
         spread: `(windows, target, y_now) -> Spread`.
-        count: the only count the task's policies honour (the instruction gate refuses
-            others), or None.
+        counts: the counts the task's policies were trained on (the instruction must name
+            one of them: the drum's strikes), or None for a task without counts.
+        read_count: the task's reading of the count in an instruction (raises ValueError).
         contrary: goals the task contradicts; the instruction gate refuses text nearer one
             of them than to every trained instruction.
         robot: a MuJoCo task with the arm (the cosine toy is not).
@@ -63,7 +66,8 @@ class TaskView:
     plot_values: Callable[[np.ndarray, np.ndarray | None], np.ndarray]
     spread: Callable[[np.ndarray, np.ndarray | None, float | None], Spread]
     reference: tuple[float, str] | None = None
-    count: int | None = None
+    counts: tuple[int, ...] | None = None
+    read_count: Callable[[str], int] | None = None
     contrary: tuple[str, ...] = ()
     robot: bool = True
 
@@ -121,7 +125,8 @@ TASKS: dict[str, TaskView] = {
         plot_values=_drum_heights,
         spread=_drum_spread,
         reference=(STRIKE_ABOVE_HEAD * 100.0, "strike line"),
-        count=TARGET_HITS,
+        counts=COUNTS,
+        read_count=parse_hit_count,
         contrary=(
             "stay away from the drum",
             "leave the drum alone",
@@ -169,11 +174,12 @@ def failure_reason(task: str, info: dict, truncated: bool) -> str:
     failure = str(info.get("failure") or "")
     if task == "drum":
         hits = int(info.get("hits", 0))
-        if hits > TARGET_HITS:
-            return f"{hits} hits: one more than the {TARGET_HITS} asked for"
-        if hits < TARGET_HITS:
-            return f"time is up at {hits} of {TARGET_HITS} hits"
-        return f"{TARGET_HITS} of {TARGET_HITS} hits, but the stick did not come to rest"
+        asked = int(info.get("target_hits", TARGET_HITS))
+        if hits > asked:
+            return f"{hits} hits: one more than the {asked} asked for"
+        if hits < asked:
+            return f"time is up at {hits} of {asked} hits"
+        return f"{asked} of {asked} hits, but the stick did not come to rest"
     if task == "duck":
         if "left the tank" in failure:
             return "the duck left the tank"
