@@ -207,7 +207,8 @@ class TaskInfo:
         movable_duck: `MoveDuck` / `--move-duck` apply.
         in_table: it is a column of Table II (`diffcontrol reproduce`).
         experiments: what `diffcontrol reproduce` runs on it: "eval" (Table II), "occlusion"
-            (`--occlude`), "move_duck" (`--move-duck`), "sampling" (the drum's Fig. 8).
+            (`--occlude`), "move_duck" (`--move-duck`), "sampling" (the drum's Fig. 8),
+            "counts" (the drum's strike counts 1-5, `app.counting`).
         dataset: `dataset(task, method, data, episodes, seed) -> (PolicyConfig,
             WindowDataset)`, the training windows (`app.datasets`).
         evaluate: `evaluate(task_info, executor, EvalRequest) -> metrics dict`.
@@ -320,7 +321,7 @@ _TASKS = (
         dataset=_robot_dataset,
         evaluate=_evaluate_robot,
         check_request=_check_robot,
-        experiments=("eval", "sampling"),
+        experiments=("eval", "sampling", "counts"),
     ),
     TaskInfo(
         name="cosine",

@@ -8,6 +8,7 @@ colours come from `app.catalogue`.
 - `perturbation_figure`: duck success with the camera blocked (Fig. 7 right) or the duck
   moved mid-episode, beside the unperturbed success and the paper's number.
 - `success_figure`: Table II's success rates beside the paper's.
+- `count_figure`: the drum's counting experiment, success against the strike count asked for.
 - `cosine_figure`: the toy (the paper's Fig. 2): windows sampled at one state, and closed-loop
   rollouts.
 """
@@ -256,4 +257,41 @@ def cosine_figure(data: Mapping, path: str | Path) -> Path:
     ax.set_title("Closed-loop rollouts (3 periods)")
     ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
+    return _save(fig, path)
+
+
+def count_figure(
+    data: Mapping[str, Mapping[str, Mapping[int, float]]],
+    methods: Sequence[str],
+    trials: Mapping[str, int],
+    path: str | Path,
+) -> Path:
+    """The drum's counting experiment: success against the strike count N asked for, one
+    line per method (training phrasings solid, held-out phrasings dashed).
+
+    Args:
+        data: method -> {"trained": {N: rate}, "held_out": {N: rate}} (`app.counting`).
+        methods: the methods to draw, in order.
+        trials: {"trained": trials per point, "held_out": ...} for the caption.
+    """
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for m in methods:
+        colour = catalogue.method(m).hex_colour
+        for kind, style, suffix in (("trained", "-", ""), ("held_out", "--", " (held-out)")):
+            points = sorted(data[m].get(kind, {}).items())
+            if points:
+                n, rate = zip(*points, strict=True)
+                ax.plot(n, 100 * np.asarray(rate), style, marker="o", color=colour,
+                        label=_label(m) + suffix)  # fmt: skip
+    ax.set_xlabel("strikes asked for (N)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-3, 103)
+    ax.set_xticks(range(1, 6))
+    ax.set_title(
+        f"Drum: exactly N strikes, then rest ({trials.get('trained', '?')} trials per point; "
+        f"dashed: held-out phrasings, {trials.get('held_out', '?')})",
+        fontsize=9,
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="upper right")
     return _save(fig, path)

@@ -38,6 +38,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from app import counting
 from app.catalogue import METHODS, PROTOCOL, method, task, task_names
 
 REPO = Path(__file__).resolve().parent.parent
@@ -45,8 +46,22 @@ REPO = Path(__file__).resolve().parent.parent
 TASKS = tuple(t for t in task_names() if task(t).in_table)
 #: Bump when a cached piece would no longer mean the same thing.
 CACHE_VERSION = 1
-DEFAULTS = {"trials": 25, "occlusion_trials": 25, "move_trials": 25, "samples": 10}
-QUICK = {"trials": 2, "occlusion_trials": 2, "move_trials": 2, "samples": 4}
+DEFAULTS = {
+    "trials": 25,
+    "occlusion_trials": 25,
+    "move_trials": 25,
+    "samples": 10,
+    "count_trials": 25,
+    "held_out_trials": 25,
+}
+QUICK = {
+    "trials": 2,
+    "occlusion_trials": 2,
+    "move_trials": 2,
+    "samples": 4,
+    "count_trials": 2,
+    "held_out_trials": 2,
+}
 #: experiment -> the request switches of its evaluation, the setting giving its trials, and
 #: its key in a method's results row (formatted with the task).
 EXPERIMENTS = {
@@ -54,6 +69,8 @@ EXPERIMENTS = {
     "occlusion": ({"occlude": True}, "occlusion_trials", "{task}_occluded"),
     "move_duck": ({"move_duck": True}, "move_trials", "{task}_moved"),
     "sampling": (None, "samples", None),
+    # the drum's counting experiment: count_1 .. count_5 (but 3) and held_out_1 .. held_out_5
+    **counting.experiments(),
 }
 
 
@@ -77,6 +94,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--samples",
         type=int,
         help="windows sampled per method at the drum's hover pose (default 10; --quick: 4)",
+    )
+    p.add_argument(
+        "--count-trials",
+        type=int,
+        help="drum rollouts per method and strike count N = 1, 2, 4, 5 (N = 3 is Table II's "
+        "drum column; default 25; --quick: 2)",
+    )
+    p.add_argument(
+        "--held-out-trials",
+        type=int,
+        help="drum rollouts per method and count N = 1..5 with the held-out phrasings "
+        "(default 25; --quick: 2)",
+    )
+    p.add_argument(
+        "--no-counts", action="store_true", help="skip the drum's counting experiment"
     )
     p.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD")
     p.add_argument("--tasks", nargs="+", default=list(TASKS), metavar="TASK")
@@ -119,6 +151,7 @@ def _settings(args: argparse.Namespace) -> dict:
     bad = [t for t in args.tasks if t not in TASKS]
     if bad:
         raise CliError(f"Unknown task(s) {', '.join(bad)}; expected {', '.join(TASKS)}.")
+    out["no_counts"] = bool(getattr(args, "no_counts", False))
     out["methods"] = [m for m in METHODS if m in args.methods]
     out["tasks"] = [t for t in TASKS if t in args.tasks]
     default_out = REPO / "docs" / "results" / ("quick" if args.quick else "")
@@ -127,9 +160,12 @@ def _settings(args: argparse.Namespace) -> dict:
 
 
 def checkpoint_fingerprint(task: str, method: str) -> dict:
-    """What identifies a checkpoint's weights: config.json's saved_at and training_steps."""
+    """What identifies a checkpoint's weights: config.json's saved_at and training_steps, and
+    whatever else the method declares decides its windows (`MethodSpec.checkpoint_identity`:
+    BID's weak model, since its forward contrast is on exactly when that is there)."""
     from app.checkpoints import checkpoint_dir
     from policy.checkpoint import read_checkpoint_config
+    from policy.registry import method_spec
 
     path = checkpoint_dir(task, method)
     meta = read_checkpoint_config(path)
@@ -143,16 +179,9 @@ def checkpoint_fingerprint(task: str, method: str) -> dict:
         "weights_dtype": meta.get("weights_dtype"),
         "weights_bytes": weights.stat().st_size if weights.exists() else None,
     }
-    if method == "bid":
-        # BID's forward contrast is on exactly when its weak model is there: part of its identity.
-        from app.checkpoints import BID_WEAK_DIR
-
-        weak = path / BID_WEAK_DIR
-        out["weak_model"] = None
-        if weak.exists():
-            weak_meta = read_checkpoint_config(weak)
-            out["weak_model"] = {k: weak_meta.get(k) for k in ("saved_at", "training_steps")}
-            key += f"|weak:{weak_meta.get('saved_at')}|{weak_meta.get('training_steps')}"
+    entries, extra_key = method_spec(method).checkpoint_identity(path)
+    out.update(entries)
+    key += extra_key
     out["fingerprint"] = hashlib.sha1(key.encode()).hexdigest()[:12]
     return out
 
@@ -311,7 +340,10 @@ def _plan(settings: dict) -> tuple[dict, dict, list[Piece]]:
     # Experiment by experiment (all plain evaluations first), so a partial run fills Table II.
     for kind, (_, count_key, _) in EXPERIMENTS.items():
         for name in settings["tasks"]:
-            if kind not in task(name).experiments:
+            family = "counts" if kind in counting.KINDS else kind
+            if family not in task(name).experiments:
+                continue
+            if settings["no_counts"] and family == "counts":
                 continue
             for m in checkpoints.get(name, {}):
                 pieces.append(Piece(kind, name, m, settings[count_key]))
@@ -409,9 +441,14 @@ def run(args: argparse.Namespace) -> int:
     results = _assemble(command, settings, seed, checkpoints, not_trained, done, started)
     _write_json(out / "results.json", results)
     (out / "table.md").write_text(render_table(results))
+    counts_table = counting.render_table(results, {m: method(m).label for m in METHODS})
+    if counts_table:
+        (out / "counts.md").write_text(counts_table)
     results["figures"] = draw_figures(results, out)
     _write_json(out / "results.json", results)
     print(render_table(results))
+    if counts_table:
+        print(counts_table)
     print(f"wrote {out / 'table.md'}, {out / 'results.json'} and {len(results['figures'])} PNGs")
     return 0
 
@@ -569,6 +606,16 @@ def draw_figures(results: dict, out: Path) -> list[str]:
     if results["drum_sampling"]:
         figures.sampling_figure(results["drum_sampling"], methods, out / "drum_sampling.png")
         written.append("drum_sampling.png")
+    counted = counting.methods_in(results)
+    if counted:
+        figures.count_figure(
+            counting.figure_data(results),
+            counted,
+            {"trained": results["settings"]["count_trials"],
+             "held_out": results["settings"]["held_out_trials"]},
+            out / "counts.png",
+        )  # fmt: skip
+        written.append("counts.png")
     for key, name, title in (
         ("duck_occluded", "occlusion.png", "with the camera blocked mid-episode"),
         ("duck_moved", "duck_moved.png", "with the duck moved mid-episode"),

@@ -416,3 +416,44 @@ def test_the_demo_explains_a_failure_against_the_count_asked():
     assert failure_reason("drum", {"hits": 4, "target_hits": 5}, True) == (
         "time is up at 4 of 5 hits"
     )
+
+
+# ---- the counting table -------------------------------------------------------------------
+
+
+def _metrics(hits, successes, n=None):
+    return {
+        "success_rate": successes / len(hits),
+        "trials": len(hits),
+        "final_progress": [{"hits": h} for h in hits],
+    }
+
+
+def test_count_outcomes_say_what_happened_in_each_trial():
+    from app.counting import outcomes
+
+    # 2 asked: two rested, one at 2 that never rested, one extra hit, one stopped at 1, one at 0
+    o = outcomes(_metrics([2, 2, 2, 3, 1, 0], successes=2), 2)
+    assert o == {"success": 2, "not_rested": 1, "extra_hit": 1, "stopped_early": 2,
+                 "no_hit": 1, "trials": 6}  # fmt: skip
+
+
+def test_the_count_summary_reads_table_iis_drum_column_for_three_and_averages_five():
+    from app.counting import render_table, summary
+
+    row = {"drum": _metrics([3, 3, 4, 2], 2)}
+    for n in (1, 2, 4, 5):
+        row[f"drum_count{n}"] = _metrics([n] * 4, 4)
+    for n in COUNTS:
+        row[f"drum_held_out{n}"] = _metrics([n, n, n + 1, 0], 2)
+    rows = {"diff_control": row, "image_bc": {"drum": _metrics([0] * 4, 0)}}
+    s = summary(rows)
+    assert set(s) == {"diff_control"}  # Table II's column alone is no counting experiment
+    assert s["diff_control"]["trained"][3] == 0.5
+    assert s["diff_control"]["mean_trained"] == pytest.approx((4 * 1.0 + 0.5) / 5)
+    assert s["diff_control"]["mean_held_out"] == pytest.approx(0.5)
+    results = {"results": rows, "settings": {"methods": ["image_bc", "diff_control"],
+                                             "count_trials": 4, "held_out_trials": 4}}  # fmt: skip
+    table = render_table(results, {"diff_control": "Diff-Control", "image_bc": "Image-BC"})
+    assert "Image-BC" not in table and "| Diff-Control | 100% | 100% | 50% |" in table
+    assert "2 / 0 / 1 / 1 (1)" in table  # the N = 3 outcomes of Table II's column

@@ -164,7 +164,7 @@ def test_quick_reproduction_writes_table_json_and_figures_and_caches(assets, tmp
 
     paper_methods = [m for m, info in METHODS.items() if info.paper]  # Table II's five
     argv = ["--quick", "--trials", "1", "--occlusion-trials", "1", "--move-trials", "1",
-            "--samples", "3", "--out", str(out), "--no-progress",
+            "--samples", "3", "--out", str(out), "--no-progress", "--no-counts",
             "--methods", *paper_methods]  # fmt: skip
     assert reproduce.main(argv) == 0
 
@@ -208,3 +208,30 @@ def test_quick_reproduction_writes_table_json_and_figures_and_caches(assets, tmp
         again["results"]["diff_control"]["duck"]["success_rate"]
         == rows["diff_control"]["duck"]["success_rate"]
     )
+
+
+def test_the_counting_experiment_runs_every_count_and_writes_its_table_and_figure(
+    assets, tmp_path, monkeypatch
+):
+    from app import reproduce
+    from scenes.drum_instructions import COUNTS
+
+    monkeypatch.setenv("DIFFCONTROL_ASSETS", str(assets))
+    out = tmp_path / "results"
+    argv = ["--tasks", "drum", "--methods", "diffusion_policy", "--trials", "1",
+            "--count-trials", "1", "--held-out-trials", "1", "--samples", "2",
+            "--out", str(out), "--no-progress"]  # fmt: skip
+    assert reproduce.main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    row = results["results"]["diffusion_policy"]
+    for n in COUNTS:
+        trained = row["drum" if n == 3 else f"drum_count{n}"]
+        held_out = row[f"drum_held_out{n}"]
+        assert trained.get("target_hits", 3) == n and held_out["target_hits"] == n
+        assert held_out["phrasings"] == "held_out" and "phrasings" not in trained
+        assert held_out["trials"] == trained["trials"] == 1
+    assert "drum_count3" not in row  # N = 3 is Table II's drum column, not run twice
+    table = (out / "counts.md").read_text()
+    assert "Diffusion Policy" in table and "held-out N = 5" in table
+    assert (out / "counts.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "counts.png" in results["figures"]
