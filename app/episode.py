@@ -17,6 +17,22 @@ Execution gap (the paper's Table II smoothness measure): at each replan, the dis
 the last *executed* action of the previous window, prev[h - 1], and the first action of the
 new one, new[0], over x, y, z, in cm. The first replan of an episode has none.
 
+Asynchronous replanning (`Episode(..., asynchronous=True)`, the demo; `diffcontrol eval
+--async`): the world never waits for the policy. The first window is sampled before the arm
+moves; after that a window is *requested* every h steps (the steps a synchronous episode
+replans at, from the same observation, conditioned on the window being executed) and sampled
+on the executor's worker thread while the world goes on executing the current window. When it
+*arrives* d steps after its request, its first d actions are dropped: those steps have already
+run, from the previous window's actions h .. h + d - 1 (the frozen prefix, real-time chunking's
+idea), and the arm goes on with new[d], new[d + 1], ... Each window's index 0 is its
+observation's step, so Diff-Control's condition is exactly the training relation (the window
+sampled h steps earlier). A window that arrives after the current one has run out (d > W - h)
+is late: the arm holds the current window's last action meanwhile. d is either the real
+arrival (the demo: the first step at which the sample is finished) or a fixed `delay_steps`
+(evaluation: reproducible). With delay 0 it is the synchronous episode, action for action.
+In this mode the execution gap is the executed transition: the last action run before the
+switch against the first one run from the new window (new[d]).
+
 Data collection (`scenes/dataset.py`) records expert episodes with its own short loop because
 `scenes/` may not import `app/`; it is the one documented exception (docs/architecture.md).
 """
@@ -150,7 +166,13 @@ class Plan:
             or for the expert).
         observation: the policy's observation dict this plan was made from.
         latency_ms: wall time of the planning call.
-        step: the control step at which it was made (actions executed before it).
+        step: the control step at which it was made (actions executed before it); the step
+            of its observation, which its window's action 0 belongs to.
+        delay_steps: asynchronous replanning: control steps from the request to the step the
+            window took over (its first `delay_steps` actions were dropped: those steps ran
+            from the previous window). 0 when synchronous.
+        late_steps: asynchronous replanning: steps the arm held the previous window's last
+            action because this window arrived after that one ran out (0: on time).
     """
 
     actions: np.ndarray
@@ -160,6 +182,13 @@ class Plan:
     observation: dict[str, np.ndarray] | None = None
     latency_ms: float = float("nan")
     step: int = 0
+    delay_steps: int = 0
+    late_steps: int = 0
+
+    @property
+    def late(self) -> bool:
+        """The window arrived after the previous one had run out (asynchronous replanning)."""
+        return self.late_steps > 0
 
 
 class Driver(Protocol):
@@ -189,9 +218,21 @@ class PolicyDriver:
         self.name = executor.method
         self.reads_image = executor.config.image_size is not None
         self.reads_language = executor.config.lang_dim is not None
+        self._in_flight = None  # the request sampling on the executor's worker, if any
 
     def reset(self, env, seed: int) -> None:
+        self.settle()
         self.executor.reset(seed=seed)
+
+    def settle(self) -> None:
+        """Wait for a request still sampling (an episode that ended or was abandoned while
+        one was in flight), so that nothing else draws from the executor's generator."""
+        pending, self._in_flight = self._in_flight, None
+        if pending is not None:
+            try:
+                pending.future.result()
+            except Exception:  # noqa: BLE001 - its episode is over; the error is not ours
+                pass
 
     def plan(self, env_obs: dict, info: dict, lang: np.ndarray | None, step: int) -> Plan:
         ex = self.executor
@@ -211,6 +252,57 @@ class PolicyDriver:
             latency_ms=float(ex.last_latency_ms),
             step=step,
         )
+
+    def request(self, env_obs: dict, info: dict, lang: np.ndarray | None, step: int) -> PendingPlan:
+        """Start sampling the next window on the executor's worker (asynchronous replanning):
+        from this observation, conditioned on the executor's previous window (the one being
+        executed). Nothing changes until `receive`."""
+        self.settle()
+        ex = self.executor
+        obs = policy_obs(env_obs, lang)
+        future = ex.submit(
+            obs,
+            num_samples=self.sampler.num_samples,
+            denoising_steps=self.sampler.denoising_steps,
+        )
+        self._in_flight = PendingPlan(
+            future=future, step=step, observation=obs, prev_window=ex.prev_window
+        )
+        return self._in_flight
+
+    def receive(self, pending: PendingPlan, delay_steps: int, late_steps: int) -> Plan:
+        """The requested window, committed as the executor's next condition (waits for it if
+        it is not finished: a simulated delay)."""
+        samples = pending.future.result()
+        if self._in_flight is pending:
+            self._in_flight = None
+        ex = self.executor
+        window = ex.commit(samples, pending.future.latency_ms())
+        h = ex.execution_horizon
+        return Plan(
+            actions=window[delay_steps : delay_steps + h],
+            window=window,
+            samples=ex.last_samples,
+            prev_window=pending.prev_window,
+            observation=pending.observation,
+            latency_ms=float(ex.last_latency_ms),
+            step=pending.step,
+            delay_steps=int(delay_steps),
+            late_steps=int(late_steps),
+        )
+
+
+@dataclass
+class PendingPlan:
+    """A window requested at `step` and sampling on the executor's worker thread."""
+
+    future: Any
+    step: int
+    observation: dict[str, np.ndarray]
+    prev_window: np.ndarray | None
+
+    def done(self) -> bool:
+        return bool(self.future.done())
 
 
 class ExpertDriver:
@@ -306,6 +398,8 @@ class EpisodeResult:
     progress: dict = field(default_factory=dict)
     #: what the schedule (or a caller) did: {"kind", "step", ...} per perturbation applied
     perturbations: list[dict] = field(default_factory=list)
+    #: asynchronous replanning: windows that arrived after the previous one had run out
+    late_windows: int = 0
 
 
 def execution_gap_cm(prev_window: np.ndarray, new_window: np.ndarray, h: int) -> float:
@@ -331,6 +425,12 @@ class Episode:
         observer: `observer(StepEvent)`, called after the reset and after every step.
         render_every_step: render every frame (videos); by default only the frames a replan
             reads are rendered.
+        asynchronous: replan without waiting (see the module's docstring): the next window is
+            sampled on the executor's worker while the current one executes. Applies to
+            policy drivers (the expert and replays have no latency and stay synchronous).
+        delay_steps: with `asynchronous`, every requested window arrives exactly this many
+            control steps after its request (a simulated inference delay, reproducible;
+            evaluation); None: when its sample is finished (the demo's real time).
     """
 
     def __init__(
@@ -344,7 +444,11 @@ class Episode:
         perturbations: Sequence[Perturbation] = (),
         observer: Callable[[StepEvent], None] | None = None,
         render_every_step: bool = False,
+        asynchronous: bool = False,
+        delay_steps: int | None = None,
     ) -> None:
+        if delay_steps is not None and int(delay_steps) < 0:
+            raise ValueError(f"delay_steps should be 0 or more. Got {delay_steps}.")
         self.env = env
         self.driver = driver
         self.seed = int(seed)
@@ -373,6 +477,14 @@ class Episode:
         self.done = False
         self.plan: Plan | None = None
         self._pending: list[np.ndarray] = []
+        self.asynchronous = bool(asynchronous) and hasattr(driver, "request")
+        self.delay_steps = None if delay_steps is None else int(delay_steps)
+        self._request: PendingPlan | None = None  # the window sampling now (asynchronous)
+        self._next_request = 0  # the step the next window is requested at (asynchronous)
+        self._held = 0  # steps the current window's last action was held (a late window)
+        self._last_action: np.ndarray | None = None
+        self._fresh_frame = True  # self.obs's image shows the world now
+        self.late_windows = 0
         self._gaps: list[float] = []
         self._applied: list[dict] = []
         self._apply_schedule(fresh_frame=True)
@@ -392,10 +504,17 @@ class Episode:
         return list(self._gaps)
 
     # ---- advancing ---------------------------------------------------------------------------
+    @property
+    def waiting(self) -> bool:
+        """A requested window is still sampling (asynchronous replanning)."""
+        return self._request is not None
+
     def step(self) -> StepEvent:
         """Execute one control step (replanning first if the window is used up)."""
         if self.done:
             raise RuntimeError("The episode has ended; make a new one.")
+        if self.asynchronous:
+            return self._step_async()
         replanned, gap = False, None
         if not self._pending:
             prev = self.plan
@@ -417,6 +536,71 @@ class Episode:
         if self.done:
             self.unwrapped.render_every_step = True
         return self._notify(action, replanned, gap)
+
+    def _step_async(self) -> StepEvent:
+        """One control step of asynchronous replanning (the module's docstring)."""
+        driver = self.driver
+        h = driver.executor.execution_horizon
+        replanned, gap = False, None
+        if self.plan is None:  # the first window, before the arm moves
+            self.plan = driver.plan(self.obs, self.info, self.lang, self.steps)
+            self._next_request = self.steps + h
+            replanned = True
+        else:
+            replanned, gap = self._take_arrival()
+        if self._request is None and self.steps >= self._next_request:
+            if driver.reads_image and not self._fresh_frame:
+                self.obs = self.unwrapped.observe()
+                self._fresh_frame = True
+            self._request = driver.request(self.obs, self.info, self.lang, self.steps)
+            self._next_request = self.steps + h
+            if self.delay_steps == 0:  # due at once: the synchronous episode
+                replanned, gap = self._take_arrival()
+        window = self.plan.window
+        index = self.steps - self.plan.step
+        if index < len(window):
+            action = window[index]
+        else:  # the next window is late: hold where this one ends
+            action = window[-1]
+            self._held += 1
+        # Render the frame the next request reads (it is due after this step).
+        self.unwrapped.render_every_step = self.render_every_step or (
+            driver.reads_image and self.steps + 1 >= self._next_request and self._request is None
+        )
+        self.obs, _, terminated, truncated, self.info = self.env.step(action)
+        self._fresh_frame = bool(self.unwrapped.render_every_step)
+        self._last_action = np.asarray(action)
+        self.steps += 1
+        self.done = bool(terminated or truncated)
+        self._apply_schedule(fresh_frame=self.unwrapped.render_every_step)
+        if self.done:
+            self.unwrapped.render_every_step = True
+        return self._notify(action, replanned, gap)
+
+    def _take_arrival(self) -> tuple[bool, float | None]:
+        """If the requested window has arrived, switch to it: (replanned, execution gap)."""
+        pending = self._request
+        if pending is None or not self._arrived(pending):
+            return False, None
+        self._request = None
+        delay = self.steps - pending.step
+        self.plan = self.driver.receive(pending, delay, self._held)
+        if self._held:
+            self.late_windows += 1
+        self._held = 0
+        gap = None
+        if self._last_action is not None:
+            # the executed transition: the last action run against the first one run from
+            # the new window (new[delay]; new[0] and prev[h - 1] when synchronous)
+            new = self.plan.window[min(delay, len(self.plan.window) - 1), :3]
+            gap = float(np.linalg.norm(new - self._last_action[:3]) * 100.0)
+            self._gaps.append(gap)
+        return True, gap
+
+    def _arrived(self, pending: PendingPlan) -> bool:
+        if self.delay_steps is None:
+            return pending.done()
+        return self.steps - pending.step >= self.delay_steps
 
     def run(self) -> EpisodeResult:
         """Step to the end and return the result."""
@@ -441,6 +625,7 @@ class Episode:
             execution_gaps_cm=list(self._gaps),
             progress=progress,
             perturbations=list(self._applied),
+            late_windows=self.late_windows,
         )
 
     # ---- perturbing (the schedule, or a caller such as the demo) -----------------------------
@@ -450,12 +635,14 @@ class Episode:
         self._scheduled_occlusion = False
         self._occlude(bool(occluded))
         self.obs = self.unwrapped.observe()
+        self._fresh_frame = True
 
     def move_duck(self, xyz) -> tuple[np.ndarray, bool]:
         """Put the duck at xyz (m) now (the observation is rendered again); returns (placed
         xyz, whether it had to be clamped inside the tank)."""
         placed, clamped = self._move_duck(xyz)
         self.obs = self.unwrapped.observe()
+        self._fresh_frame = True
         return placed, clamped
 
     def _move_duck(self, xyz) -> tuple[np.ndarray, bool]:

@@ -6,9 +6,16 @@
   action of the next, over x, y, z, in cm.
 - An occluded evaluation blocks the camera the policy reads from the protocol's step on.
 - `--move-duck` moves the duck 8-12 cm at the protocol's step, the same way for a seed.
+- Asynchronous replanning: a window requested every h steps, conditioned on the window being
+  executed, arrives d steps later and takes over at its action d (the d actions run meanwhile
+  came from the previous window and are never run again); later than the current window
+  lasts, the arm holds and the window counts as late; with d = 0 it is the synchronous
+  episode; in real time the world never waits for the sample.
 """
 
 from __future__ import annotations
+
+from concurrent.futures import Future
 
 import numpy as np
 import pytest
@@ -134,6 +141,144 @@ def test_diff_control_is_conditioned_on_its_own_previous_window():
     # ... and the env executed the first h actions of every window, in order.
     executed = np.concatenate([p.window[:h] for p in plans])
     np.testing.assert_allclose(np.array(env.actions), executed)
+
+
+def recording(policy) -> list:
+    """Make `policy.sample` record the previous window each call was conditioned on."""
+    seen: list[np.ndarray | None] = []
+    sample = policy.sample
+
+    def recording_sample(obs, num_samples=1, prev_action=None, generator=None, **kw):
+        seen.append(None if prev_action is None else prev_action[0].clone().numpy())
+        return sample(obs, num_samples, prev_action=prev_action, generator=generator, **kw)
+
+    policy.sample = recording_sample
+    return seen
+
+
+def run_async(max_steps: int, delay_steps: int | None, executor=None, observer=None):
+    """An asynchronous episode of the tiny Diff-Control; (env, replans, episode, seen)."""
+    policy = arm_policy("diff_control")
+    seen = recording(policy)
+    env = FakeArmEnv(max_steps=max_steps)
+    plans: list[Plan] = []
+
+    def observe(event):
+        if event.replanned:
+            plans.append(event.plan)
+        if observer is not None:
+            observer(event)
+
+    episode = Episode(
+        env,
+        PolicyDriver(executor(policy) if executor else WindowExecutor(policy, seed=0)),
+        seed=3,
+        observer=observe,
+        asynchronous=True,
+        delay_steps=delay_steps,
+    )
+    episode.run()
+    return env, plans, episode, seen
+
+
+def executed_from(plans: list[Plan], steps: int) -> np.ndarray:
+    """What the arm should have run: at each step the newest window that has taken over
+    (at plan.step + plan.delay_steps), at its own index, or its last action once it ran out."""
+    out = []
+    for t in range(steps):
+        plan = [p for p in plans if p.step + p.delay_steps <= t][-1]
+        out.append(plan.window[min(t - plan.step, len(plan.window) - 1)])
+    return np.array(out)
+
+
+def test_async_replanning_with_no_delay_is_the_synchronous_episode():
+    runs = []
+    for asynchronous in (False, True):
+        env = FakeArmEnv(max_steps=40)
+        ex = WindowExecutor(arm_policy("diff_control"), seed=0)
+        result = Episode(
+            env, PolicyDriver(ex), seed=3, asynchronous=asynchronous, delay_steps=0
+        ).run()
+        runs.append((np.array(env.actions), result.execution_gaps_cm))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_allclose(runs[0][1], runs[1][1], rtol=1e-6)
+    assert len(runs[1][1]) == 4
+
+
+def test_async_replanning_freezes_the_delay_and_conditions_on_the_executing_window():
+    d, h = 3, 8
+    env, plans, episode, seen = run_async(max_steps=40, delay_steps=d)
+    # requested at the synchronous replan steps, from their observations ...
+    assert [p.step for p in plans] == [0, 8, 16, 24, 32]
+    assert [p.delay_steps for p in plans] == [0, d, d, d, d]
+    # ... each conditioned on the window being executed when it was requested
+    assert seen[0] is None
+    for k in range(1, len(plans)):
+        np.testing.assert_array_equal(seen[k], plans[k - 1].window)
+        np.testing.assert_array_equal(plans[k].prev_window, plans[k - 1].window)
+    actions = np.array(env.actions)
+    np.testing.assert_allclose(actions, executed_from(plans, 40))
+    for k in range(1, len(plans)):
+        start = plans[k].step
+        # the d steps of the delay ran the previous window's actions h .. h + d - 1 ...
+        np.testing.assert_allclose(actions[start : start + d], plans[k - 1].window[h : h + d])
+        # ... and the new window took over at its action d: its first d are never run
+        np.testing.assert_allclose(actions[start + d], plans[k].window[d])
+        for a in plans[k].window[:d]:
+            assert not np.any(np.all(np.isclose(actions, a, atol=1e-7), axis=1))
+    # the gap is the executed transition: prev[h + d - 1] against new[d]
+    want = 100 * np.linalg.norm(plans[2].window[d, :3] - plans[1].window[h + d - 1, :3])
+    assert episode.execution_gaps_cm[1] == pytest.approx(want, rel=1e-5)
+    assert episode.late_windows == 0 and episode.result().late_windows == 0
+
+
+def test_a_window_later_than_the_current_one_lasts_is_late_and_the_arm_holds():
+    d = 10  # W - h = 8 steps of the current window are left at a request
+    env, plans, episode, _ = run_async(max_steps=40, delay_steps=d)
+    actions = np.array(env.actions)
+    # window 0 runs out after step 15; steps 16 and 17 hold its last action
+    np.testing.assert_allclose(actions[16:18], np.stack([plans[0].window[-1]] * 2))
+    assert plans[1].step == 8 and plans[1].delay_steps == d and plans[1].late_steps == 2
+    # the next request waits for that arrival (one window in flight), at step 18
+    assert plans[2].step == 18
+    np.testing.assert_allclose(actions, executed_from(plans, 40))
+    assert episode.late_windows == sum(p.late for p in plans) >= 2
+
+
+def test_in_real_time_the_world_never_waits_for_the_sample():
+    """delay_steps=None: a window takes over at the first step at which its sample is done.
+    The fake worker finishes each sample only when the episode has gone K steps further."""
+    K = 5
+    gates: list[tuple[int, Future, np.ndarray]] = []
+
+    class Gated(WindowExecutor):
+        def submit(self, obs, num_samples=1, prev_window=None, denoising_steps=None):
+            future: Future = Future()
+            future.latency_ms = lambda: 123.0
+            samples = self.sample(obs, num_samples, prev_window, denoising_steps)
+            gates.append((self.steps_now, future, samples))
+            return future
+
+    executor = None
+
+    def make(policy):
+        nonlocal executor
+        executor = Gated(policy, seed=0)
+        executor.steps_now = 0
+        return executor
+
+    def release(event):
+        executor.steps_now = event.step
+        for requested, future, samples in gates:
+            if not future.done() and event.step - requested >= K:
+                future.set_result(samples)
+
+    env, plans, episode, seen = run_async(40, None, executor=make, observer=release)
+    assert len(env.actions) == 40  # the world went on while every sample was pending
+    assert [p.delay_steps for p in plans[1:]] == [K] * (len(plans) - 1)
+    assert [p.step for p in plans] == [0, 8, 16, 24, 32]
+    np.testing.assert_allclose(np.array(env.actions), executed_from(plans, 40))
+    assert plans[1].latency_ms == 123.0
 
 
 class ScriptedDriver:
