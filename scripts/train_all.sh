@@ -41,12 +41,24 @@ for task in $TASKS; do
     ship cosine diff_control "$RUNS/cosine/diff_control"
     continue
   fi
-  "$DC" collect --task "$task" --out "$DATA/$task.zarr"
+  # The drum's demonstrations ask for 1-5 strikes, 60 episodes per count (the counting
+  # experiment; docs/scenes.md). BID's weak model is the base's checkpoint a fifth of the way
+  # through its run (--keep-step), shipped as diffusion_policy/early/.
+  case "$task" in
+    drum) COLLECT=(--counts 1,2,3,4,5 --episodes 300); KEEP=2000 ;;
+    *) COLLECT=(); KEEP=1600 ;;
+  esac
+  "$DC" collect --task "$task" --out "$DATA/$task.zarr" "${COLLECT[@]}"
   for method in $METHODS; do
+    EXTRA=()
+    [ "$method" = diff_control ] && EXTRA=(--keep-step "$KEEP")
     "$DC" train --task "$task" --method "$method" --data "$DATA/$task.zarr" \
-      --out "$RUNS/$task/$method" --half
+      --out "$RUNS/$task/$method" --half "${EXTRA[@]}"
     if [ "$method" = diff_control ]; then
       ship "$task" diffusion_policy "$RUNS/$task/diff_control/base"
+      early="assets/checkpoints/$task/diffusion_policy/early"
+      mkdir -p "$early"
+      cp "$RUNS/$task/diff_control/base/step_$KEEP/"* "$early/"
     fi
     ship "$task" "$method" "$RUNS/$task/$method"
   done
