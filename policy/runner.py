@@ -55,6 +55,7 @@ class WindowExecutor:
 
             self.sampler = make_fast(self.policy)
         self._worker: ThreadPoolExecutor | None = None
+        self._submitted: Future | None = None  # the newest `submit`, until it is finished
         self.config = policy.config
         self.seed = seed
         self.denoising_steps = denoising_steps
@@ -72,6 +73,7 @@ class WindowExecutor:
     def reset(self, prev_window: np.ndarray | None = None, seed: int | None = None) -> None:
         """Start an episode. `prev_window` (W, A) gives the policy a history to start from
         (the toy's rollouts do); by default the first window has none."""
+        self.settle()
         if seed is not None:
             self.seed = seed
         if self.seed is not None:
@@ -184,7 +186,19 @@ class WindowExecutor:
 
         future = self._worker.submit(job)
         future.latency_ms = lambda: timing["ms"]
+        self._submitted = future
         return future
+
+    def settle(self) -> None:
+        """Wait until a `submit` still sampling has finished (its result, or error, is left
+        to its future). `reset` calls it: an episode abandoned while a window was sampling
+        must not draw from the generator the next episode has just seeded."""
+        future, self._submitted = self._submitted, None
+        if future is not None:
+            try:
+                future.exception()
+            except Exception:  # noqa: BLE001 - cancelled: nothing is running
+                pass
 
     def commit(self, samples: np.ndarray, latency_ms: float = float("nan")) -> np.ndarray:
         """Make samples[0] the executed window (the next call's condition); returns it (W, A).

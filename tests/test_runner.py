@@ -77,3 +77,28 @@ def test_bad_previous_windows_are_refused(dc):
         WindowExecutor(dc).reset(prev_window=np.zeros((3, 1)))
     with pytest.raises(ConfigError, match="NaN"):
         WindowExecutor(dc).reset(prev_window=np.full((8, 1), np.nan))
+
+
+def test_reset_waits_for_a_window_still_sampling_so_seeded_episodes_repeat(dc):
+    """An episode abandoned while `submit` samples (the demo's Reset during a replan): the
+    next episode's reset waits for it, so the seeded generator is not drawn from twice."""
+    import threading
+
+    obs = {"state": np.array([0.2], dtype=np.float32)}
+    ex = WindowExecutor(dc, seed=5)
+    want = ex.sample(obs)
+    gate = threading.Event()
+    sample = ex.sample
+
+    def slow_sample(*args, **kwargs):
+        gate.wait(5.0)
+        return sample(*args, **kwargs)
+
+    ex.sample = slow_sample
+    future = ex.submit(obs)
+    threading.Timer(0.3, gate.set).start()
+    ex.reset(seed=5)
+    assert future.done()  # reset waited for it ...
+    ex.sample = sample
+    np.testing.assert_array_equal(ex.sample(obs), want)  # ... and then seeded the generator
+    ex.close()
