@@ -24,7 +24,13 @@ import time
 from pathlib import Path
 
 BATCHES = (1, 8, 32)
-ORDER = ("diffusion_policy", "diff_control", "image_bc", "bcz_lstm", "modattn", "bid")
+
+
+def method_order() -> tuple[str, ...]:
+    """The methods timed, in the catalogue's order (read at each call, never a copy)."""
+    from app.catalogue import method_names
+
+    return method_names()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -172,12 +178,12 @@ def _obs(cfg):
 
 
 def load_policies(task: str) -> dict[str, object]:
-    """method -> the shipped policy of `task`, in ORDER; methods without a checkpoint are left
-    out."""
+    """method -> the shipped policy of `task`, in `method_order()`; methods without a
+    checkpoint are left out."""
     from app.checkpoints import available_methods, load_policy
 
     usable = {m for m, why in available_methods(task).items() if why is None}
-    return {m: load_policy(task, m) for m in ORDER if m in usable}
+    return {m: load_policy(task, m) for m in method_order() if m in usable}
 
 
 def first_calls(policies: dict, obs: dict) -> tuple[dict, list[dict]]:
@@ -283,14 +289,14 @@ def summary(rows: list[dict], load: int) -> dict:
             out["diff_control_over_diffusion_policy"][path] = round(
                 dc["ms_median"] / dp["ms_median"], 3
             )
-    for method in ORDER:
+    for method in method_order():
         e, f = _pick(rows, method, "eager"), _pick(rows, method, "fast")
         if e and f:
             out["fast_over_eager"][method] = round(f["ms_median"] / e["ms_median"], 3)
     if load:
         phase = f"load{load}"
         out[f"{phase}_over_quiet"] = {}
-        for method in ORDER:
+        for method in method_order():
             for path in ("eager", "fast"):
                 q, loaded = _pick(rows, method, path), _pick(rows, method, path, phase=phase)
                 if q and loaded:

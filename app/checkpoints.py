@@ -1,15 +1,16 @@
 """Where the shipped checkpoints live and which methods a task can run.
 
-Checkpoints are looked up as `<assets>/checkpoints/<task>/<method>/`, where `<assets>` is the
-repository's `assets/` folder or the directory named by $DIFFCONTROL_ASSETS.
+Checkpoints are looked up as `<assets>/checkpoints/<task>/<folder>/`, where `<assets>` is the
+repository's `assets/` folder or the directory named by $DIFFCONTROL_ASSETS and `<folder>` is
+the method's `policy.registry.MethodSpec.checkpoint_method` (its own name, except for a method
+that reads another's checkpoint: BID decodes the task's Diffusion Policy). How a method loads
+is its own (`MethodSpec.load`); nothing here names a method.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-
-from policy.config import METHODS
 
 REPO_ASSETS = Path(__file__).resolve().parent.parent / "assets"
 
@@ -18,24 +19,20 @@ def assets_dir() -> Path:
     return Path(os.environ.get("DIFFCONTROL_ASSETS", REPO_ASSETS))
 
 
-#: BID has no checkpoint of its own: it decodes the task's Diffusion Policy, and the weak model
-#: of its forward contrast is an earlier checkpoint of that training run, in `<that dir>/early/`
-#: (without one, forward contrast is off: backward coherence alone).
-CHECKPOINT_OF = {"bid": "diffusion_policy"}
-BID_WEAK_DIR = "early"
-
-
 def checkpoint_dir(task: str, method: str) -> Path:
-    return assets_dir() / "checkpoints" / task / CHECKPOINT_OF.get(method, method)
+    from policy.registry import method_spec
+
+    return assets_dir() / "checkpoints" / task / method_spec(method).checkpoint_method
 
 
 def available_methods(task: str) -> dict[str, str | None]:
     """method -> None if its checkpoint for `task` loads, else the reason it cannot run."""
+    from policy import registry
     from policy.checkpoint import read_checkpoint_config
     from policy.errors import CheckpointError
 
     out: dict[str, str | None] = {}
-    for method in METHODS:
+    for method, spec in registry.SPECS.items():
         path = checkpoint_dir(task, method)
         if not path.exists():
             out[method] = f"no checkpoint for {task} (expected {path})"
@@ -45,7 +42,7 @@ def available_methods(task: str) -> dict[str, str | None]:
         except CheckpointError as exc:
             out[method] = str(exc)
             continue
-        if meta["method"] != CHECKPOINT_OF.get(method, method) or meta["task"] != task:
+        if meta["method"] != spec.checkpoint_method or meta["task"] != task:
             out[method] = f"{path} holds {meta['method']} for {meta['task']}"
             continue
         out[method] = None
@@ -72,19 +69,13 @@ def load_executor(
 
 
 def load_policy(task: str, method: str, device: str = "cpu", checkpoint: str | Path | None = None):
-    """The policy of the shipped (or given) checkpoint; for `bid`, BID around the Diffusion
-    Policy checkpoint, with forward contrast against its `early/` if that is there.
+    """The policy of the shipped (or given) checkpoint, loaded the method's own way
+    (`policy.registry.MethodSpec.load`: for `bid`, BID around the Diffusion Policy checkpoint,
+    with forward contrast against its `early/` if that is there).
 
     Raises policy.errors.CheckpointError with the reason when it cannot be loaded.
     """
-    from policy.checkpoint import load_checkpoint
+    from policy.registry import method_spec
 
     path = Path(checkpoint) if checkpoint is not None else checkpoint_dir(task, method)
-    if method != "bid":
-        return load_checkpoint(path, method=method, task=task, device=device)
-    from policy.bid import BidOptions, load_bid
-
-    weak = path / BID_WEAK_DIR
-    weak = weak if weak.exists() else None
-    options = BidOptions(forward_contrast=weak is not None)
-    return load_bid(path, weak, options, task=task, device=device)
+    return method_spec(method).load(path, task=task, device=device)

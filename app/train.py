@@ -68,15 +68,11 @@ def run(args: argparse.Namespace) -> int:
     from app.presets import preset
     from policy.checkpoint import load_checkpoint
     from policy.diff_control import DiffControlPolicy
-    from policy.registry import build_policy
+    from policy.registry import build_policy, method_spec
     from policy.train import distributed_context, resolve_device, seed_everything, train
 
-    if args.method == "bid":
-        raise CliError(
-            "bid is training-free: it decodes the task's Diffusion Policy (train --method "
-            "diffusion_policy; an earlier checkpoint of that run in <checkpoint>/early/ is its "
-            "weak model)."
-        )
+    if not method_spec(args.method).trainable:  # its own reason (e.g. a training-free decoder)
+        raise CliError(method_spec(args.method).not_trainable)
     try:
         preset(args.task, args.method)
     except ValueError as exc:

@@ -29,7 +29,7 @@ from policy.normalizer import MinMaxNormalizer
 
 
 class Policy(nn.Module, ABC):
-    """Base class of all five methods.
+    """Base class of every method.
 
     Subclasses implement `compute_loss` and `sample`. `forward(batch)` is the loss, so a
     policy can be wrapped in DistributedDataParallel as it is.
@@ -39,6 +39,34 @@ class Policy(nn.Module, ABC):
     uses_history: bool = False
     #: True for methods whose samples differ from call to call (the diffusion methods).
     stochastic: bool = False
+
+    # ---- hooks the app reads through `policy.registry.MethodSpec` ---------------------
+    # A method that stores, loads, trains or samples fast like the others declares nothing;
+    # one that does not (BID) overrides these in its own file, so no caller names it.
+
+    #: The method whose checkpoint folder (`<task>/<name>/`) this one reads; None: its own.
+    checkpoint_method: str | None = None
+    #: None if `diffcontrol train` trains it, else the one-line reason it cannot.
+    not_trainable: str | None = None
+
+    @classmethod
+    def load(cls, path, method: str, task: str | None = None, device="cpu") -> Policy:
+        """The policy stored in checkpoint directory `path` (checked to hold `method` for
+        `task`). Raises policy.errors.CheckpointError with the reason when it cannot."""
+        from policy.checkpoint import load_checkpoint
+
+        return load_checkpoint(path, method=method, task=task, device=device)
+
+    @classmethod
+    def checkpoint_identity(cls, path) -> tuple[dict, str]:
+        """What, besides the checkpoint in `path` itself, decides this method's windows:
+        (entries for a results record, a string appended to its cache key). Default: nothing."""
+        return {}, ""
+
+    def fast_sampler(self, make_fast):
+        """A sampler with this policy's `sample` contract built with `make_fast(policy)` (the
+        fast path of `policy.fast`), or None for the default: `make_fast(self)`."""
+        return None
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()

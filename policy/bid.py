@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -165,6 +166,17 @@ class BidPolicy(Policy):
     uses_history = True
     stochastic = True
     options_class = BidOptions
+    # The hooks of `policy.base.Policy`: BID stores nothing of its own.
+    #: It reads the task's Diffusion Policy checkpoint ...
+    checkpoint_method = "diffusion_policy"
+    #: ... and, as its weak model, an earlier checkpoint of that run in this sub-folder (without
+    #: one, forward contrast is off: backward coherence alone).
+    weak_dir = "early"
+    not_trainable = (
+        "bid is training-free: it decodes the task's Diffusion Policy (train --method "
+        "diffusion_policy; an earlier checkpoint of that run in <checkpoint>/early/ is its "
+        "weak model)."
+    )
 
     def __init__(
         self,
@@ -204,6 +216,32 @@ class BidPolicy(Policy):
         self.action_normalizer = strong.action_normalizer
         self.state_normalizer = strong.state_normalizer
         self.last_decision: BidDecision | None = None
+
+    @classmethod
+    def load(cls, path, method: str = "bid", task: str | None = None, device="cpu") -> BidPolicy:
+        """BID around the Diffusion Policy checkpoint in `path`, with forward contrast against
+        `path/early/` if that is there."""
+        weak = Path(path) / cls.weak_dir
+        weak = weak if weak.exists() else None
+        options = BidOptions(forward_contrast=weak is not None)
+        return load_bid(path, weak, options, task=task, device=device)
+
+    @classmethod
+    def checkpoint_identity(cls, path) -> tuple[dict, str]:
+        """The weak model: forward contrast is on exactly when it is there."""
+        from policy.checkpoint import read_checkpoint_config
+
+        weak = Path(path) / cls.weak_dir
+        if not weak.exists():
+            return {"weak_model": None}, ""
+        meta = read_checkpoint_config(weak)
+        entry = {k: meta.get(k) for k in ("saved_at", "training_steps")}
+        return {"weak_model": entry}, f"|weak:{entry['saved_at']}|{entry['training_steps']}"
+
+    def fast_sampler(self, make_fast) -> BidPolicy:
+        """BID drawing its candidates from its policies' fast samplers."""
+        strong, weak = (None if p is None else make_fast(p) for p in (self.strong, self.weak))
+        return BidPolicy(self.strong, self.weak, self.options, samplers=(strong, weak))
 
     @property
     def backend(self) -> str:

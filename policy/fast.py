@@ -734,15 +734,14 @@ def make_fast(policy, backend: str = "auto", threads: int | None = None, cache_d
     neither can be built (onnxruntime missing for a baseline, an export that fails), the policy
     itself is returned, eager, and a warning says so once per reason.
     """
-    from policy.bid import BidPolicy
     from policy.diffusion_policy import DiffusionPolicy
 
-    if isinstance(policy, BidPolicy):  # BID's candidates come from its policies' fast samplers
-        strong, weak = (
-            None if p is None else make_fast(p, backend, threads, cache_dir)
-            for p in (policy.strong, policy.weak)
-        )
-        return BidPolicy(policy.strong, policy.weak, policy.options, samplers=(strong, weak))
+    # A method that samples through other policies builds its own (BID: its candidates come
+    # from its policies' fast samplers), with this function for each of them.
+    hook = getattr(policy, "fast_sampler", None)
+    own = hook(lambda p: make_fast(p, backend, threads, cache_dir)) if hook else None
+    if own is not None:
+        return own
     try:
         if isinstance(policy, DiffusionPolicy):
             return FastSampler(policy, backend=backend, threads=threads, cache_dir=cache_dir)

@@ -6,12 +6,16 @@ facts (labels, colours, the paper's numbers) are keyed by them in `app/catalogue
 
 Adding a method: its file in `policy/` (a `Policy` subclass with an `options_class`
 dataclass), one `MethodSpec` row below, its name in `policy.config.METHODS`, and its label
-in `app/catalogue.py`.
+in `app/catalogue.py`. A method that does not store, load, train or sample fast like the
+others overrides the hooks of `policy.base.Policy` in its own file (`checkpoint_method`,
+`load`, `not_trainable`, `checkpoint_identity`, `fast_sampler`; BID does); the app reads
+them through `MethodSpec` and never names a method.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from policy.base import Policy
 from policy.bcz_lstm import BCZLSTMPolicy
@@ -52,6 +56,32 @@ class MethodSpec:
     def stochastic(self) -> bool:
         """Its windows differ from call to call (the diffusion methods)."""
         return self.policy_class.stochastic
+
+    # The hooks of `policy.base.Policy`, which the app reads here instead of naming a method.
+    @property
+    def checkpoint_method(self) -> str:
+        """The method whose checkpoint folder it reads (its own, or BID's Diffusion Policy)."""
+        return self.policy_class.checkpoint_method or self.name
+
+    @property
+    def trainable(self) -> bool:
+        """`diffcontrol train` can train it (else `not_trainable` says why not)."""
+        return self.policy_class.not_trainable is None
+
+    @property
+    def not_trainable(self) -> str | None:
+        return self.policy_class.not_trainable
+
+    def load(self, path, task: str | None = None, device="cpu") -> Policy:
+        """The policy of checkpoint directory `path` (its `checkpoint_method`'s folder).
+
+        Raises policy.errors.CheckpointError with the reason when it cannot be loaded."""
+        return self.policy_class.load(Path(path), self.name, task=task, device=device)
+
+    def checkpoint_identity(self, path) -> tuple[dict, str]:
+        """What besides the checkpoint in `path` decides its windows: (record entries, a
+        string for the cache key); ({}, "") for a method that is its checkpoint."""
+        return self.policy_class.checkpoint_identity(Path(path))
 
 
 SPECS: dict[str, MethodSpec] = {
