@@ -73,12 +73,30 @@ def fake_availability(task: str) -> dict[str, str | None]:
         "image_bc": "no checkpoint (test)",
         "modattn": "no checkpoint (test)",
         "bcz_lstm": None,  # listed, but its loader fails: a broken asset
+        "bid": None,
     }
+
+
+#: The small BID of these tests: 9 candidates, 3 kept (so that the counts are told apart).
+BID_CANDIDATES, BID_KEPT = 9, 3
+
+
+def tiny_bid(task: str, device: str = "cpu"):
+    """BID around a tiny untrained Diffusion Policy, with another as its weak model."""
+    from policy.bid import BidOptions, BidPolicy
+    from policy.runner import WindowExecutor
+
+    strong = tiny_executor(task, "diffusion_policy", device).policy
+    weak = tiny_executor(task, "diffusion_policy", device).policy
+    options = BidOptions(candidates=BID_CANDIDATES, keep=BID_KEPT)
+    return WindowExecutor(BidPolicy(strong, weak, options), device=device, seed=0)
 
 
 def loader(task: str, method: str, device: str = "cpu"):
     if method == "bcz_lstm":
         raise FileNotFoundError("assets/checkpoints/duck/bcz_lstm/model.safetensors is truncated")
+    if method == "bid":
+        return tiny_bid(task, device)
     return tiny_executor(task, method, device)
 
 
@@ -469,6 +487,120 @@ def test_policy_run_draws_samples_compare_and_previous_window(duck):
     latency, late = panel.latency.value.split(" (")
     assert float(latency) > 0 and late.endswith(f"of {frame.replans} late)")
     click(panel.reset)
+
+
+def test_bid_run_draws_candidates_kept_and_executed_in_their_own_strokes(duck):
+    """BID runs, Compare sets Diff-Control beside it; BID's set is the decision that produced
+    the executed window: its candidates ranked, the set-aside ones thin and faint, the kept
+    ones at the samples' width, the executed one thickest; the legend names those strokes."""
+    from app.web.overlays import CANDIDATE_PX, CHOSEN_PX, SAMPLE_PX, faint, method_color
+
+    panel, session = duck.panel, duck.session
+    panel.policy.value = "BID"
+    panel.compare.value = True
+    panel.samples.value = 4
+    panel.instruction.value = "scoop up the floating duck"
+    click(panel.run)
+    assert panel.status.value == "running", panel.feedback.content
+
+    def kept_by_the_previous_window() -> bool:
+        plan = session.frame.plan
+        return (
+            plan is not None
+            and plan.prev_window is not None
+            and plan.selection is not None
+            and plan.compare_samples is not None
+        )
+
+    wait_for(kept_by_the_previous_window, timeout=90, what="a BID replan with a history")
+    click(panel.pause)
+    plan = session.sync().plan
+    n, k = BID_CANDIDATES, BID_KEPT
+    assert plan.method == "bid" and plan.samples.shape == (n, 16, 7)
+    assert plan.selection.kept == k and sorted(plan.selection.order) == list(range(n))
+    assert plan.compare_method == "diff_control" and plan.compare_samples.shape == (4, 16, 7)
+    assert plan.compare_selection is None
+    # The ranked candidates are the executed decision's: the kept ones are the closest to
+    # the previous window.
+    import torch
+
+    from policy.bid import backward_coherence
+
+    back = backward_coherence(
+        torch.from_numpy(np.array(plan.samples))[None],
+        torch.from_numpy(np.array(plan.prev_window))[None],
+        8,
+        0.99,
+    )[0].numpy()
+    assert back[:k].max() <= back[k:].min() + 1e-6
+    sets, strokes = duck.overlay.visible_sets, duck.overlay.strokes
+    bid = method_color("bid")
+    assert sets.get("samples_candidates") == (n - k) * 15
+    assert strokes["samples_candidates"] == (faint(bid), CANDIDATE_PX)
+    assert sets.get("samples") == k * 15 and strokes["samples"] == (bid, SAMPLE_PX)
+    assert sets.get("samples_chosen") == 15 and strokes["samples_chosen"] == (bid, CHOSEN_PX)
+    assert sets.get("samples_ends") == k  # end dots on the kept ones only
+    assert sets.get("compare") == 4 * 15 and "compare_candidates" not in sets
+    legend = panel.legend.content
+    assert "magenta, thickest: the window BID executed" in legend
+    assert f"magenta: the {k - 1} other candidates it kept" in legend
+    assert f"faint magenta, thin: the {n - k} of its {n} candidates it set aside" in legend
+    assert "BID's 9 sampled windows" not in legend  # the plain line is replaced
+    assert "blue: Diff-Control's 4 from the same observation (Compare)" in legend
+    assert panel.plot.shown == ("duck", (("bid", n), ("diff_control", 4)))
+    click(panel.reset)
+
+
+def test_bid_as_compare_partner_shows_one_decision(duck):
+    """The sampler asks a picking Compare partner for one decision, from an object of its own
+    (the running executor's decision is never overwritten); the overlay draws its three
+    strokes and, when it is gone, clears them."""
+    from app.observation import policy_obs
+    from app.web.frame import Plan, frozen
+    from app.web.overlays import PlanOverlay
+    from app.web.sampler import OverlayRequest, OverlaySampler
+
+    running = tiny_executor("duck", "diff_control")
+    bid = tiny_bid("duck")
+    rng = np.random.default_rng(1)
+    env_obs = {
+        "image": rng.integers(0, 255, (96, 96, 3), dtype=np.uint8),
+        "ee_pose": np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]),
+    }
+    obs = policy_obs(env_obs, np.zeros(384, dtype=np.float32))
+    prev = running.sample(obs, 1)[0]
+    bid.sample(obs, 1, prev_window=prev)
+    decision = bid.sampler.last_decision
+    plan = Plan(
+        "diff_control", frozen(running.sample(obs, 1, prev)), prev_window=frozen(prev), step=8,
+        complete=False,
+    )  # fmt: skip
+    sampler = OverlaySampler()
+    try:
+        sampler.request(OverlayRequest(1, plan, obs, 2, running, "bid", bid))
+        assert sampler.idle(60)
+        _, done = sampler.take()
+    finally:
+        sampler.stop()
+    assert bid.sampler.last_decision is decision
+    n, k = BID_CANDIDATES, BID_KEPT
+    assert done.samples.shape == (3, 16, 7) and done.selection is None
+    assert done.compare_samples.shape == (n, 16, 7) and done.compare_selection.kept == k
+    overlay = PlanOverlay(duck.server, root="/test_compare_bid")  # not the view's
+    overlay.show_plan(done, {"bid": "BID", "diff_control": "Diff-Control"})
+    sets = overlay.visible_sets
+    assert sets.get("compare_candidates") == (n - k) * 15 and sets.get("compare") == k * 15
+    assert sets.get("compare_chosen") == 15 and "samples_candidates" not in sets
+    overlay.show_plan(replace_compare(done))
+    assert "compare_candidates" not in overlay.visible_sets
+    assert "compare_chosen" not in overlay.visible_sets
+    overlay.clear()
+
+
+def replace_compare(plan):
+    from dataclasses import replace
+
+    return replace(plan, compare_method=None, compare_samples=None, compare_selection=None)
 
 
 def test_execution_gap_readout_is_the_papers(duck):

@@ -23,6 +23,24 @@ def frozen(array: np.ndarray | None, dtype=None) -> np.ndarray | None:
 
 
 @dataclass(frozen=True)
+class Selection:
+    """How a method that picks among candidates (BID) chose its window at one replan.
+
+    A set of windows that comes with a `Selection` holds that method's candidates ranked:
+    [0] the one executed (or, for Compare, the one it would execute), [1:kept] the others it
+    kept by backward coherence, [kept:] those it set aside.
+
+    Attributes:
+        kept: K, how many of the ranked windows were kept, the executed one included (all of
+            them at an episode's first window, where there is no previous window to keep by).
+        order: (N,) each ranked window's index among the candidates in the order drawn.
+    """
+
+    kept: int
+    order: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
 class Plan:
     """What the policies sampled at one replanning step.
 
@@ -35,6 +53,9 @@ class Plan:
         step: control step of the episode at which it was made.
         target: (3,) the task's target at that step (the drum head, the duck), or None.
         complete: False while the extra samples are still being drawn on the sampler thread.
+        selection: with a method that picks among candidates (BID), how it picked: `samples`
+            are then its candidates ranked (see `Selection`); None otherwise.
+        compare_selection: the same for `compare_samples`.
     """
 
     method: str
@@ -45,18 +66,37 @@ class Plan:
     step: int = 0
     target: np.ndarray | None = None
     complete: bool = True
+    selection: Selection | None = None
+    compare_selection: Selection | None = None
 
     def with_samples(
-        self, more: np.ndarray | None, compare_method: str | None, compare: np.ndarray | None
+        self,
+        more: np.ndarray | None,
+        compare_method: str | None,
+        compare: np.ndarray | None,
+        *,
+        candidates: np.ndarray | None = None,
+        selection: Selection | None = None,
+        compare_selection: Selection | None = None,
     ) -> Plan:
-        """This plan with the sampler thread's extra samples (and Compare's) added."""
-        samples = self.samples if more is None else np.concatenate([self.samples, more], axis=0)
+        """This plan with the sampler thread's extra samples (and Compare's) added.
+
+        `candidates` (N, W, A) with `selection`: the running policy's ranked candidates, which
+        replace its samples (their [0] is the window it executed); `compare_selection` goes
+        with `compare`."""
+        if candidates is not None:
+            samples = candidates
+        else:
+            samples = self.samples if more is None else np.concatenate([self.samples, more], 0)
+            selection = None
         return replace(
             self,
             samples=frozen(samples),
             compare_method=compare_method if compare is not None else None,
             compare_samples=frozen(compare),
             complete=True,
+            selection=selection,
+            compare_selection=compare_selection if compare is not None else None,
         )
 
 

@@ -8,6 +8,12 @@ dot, the executed window is drawn wider, and a label at each set's end names the
 MuJoCo's tools (the ladle's bowl, the drumstick) would hide paths drawn where the tool tip
 is, so every overlay is drawn a few centimetres towards the viewer (`offset`).
 Each set is one node, so a replan costs a handful of messages.
+
+A set that comes with a `Selection` (BID's: its candidates ranked) is drawn in three strokes:
+the candidates it set aside thin and faint, the ones it kept (closest to the previous window)
+at the samples' width, and the one it executed (or, for Compare, would execute) thickest.
+`selection_legend` words the panel's legend lines for such a set, listing only the strokes
+that are drawn.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ PREVIOUS_COLOR = ((220, 0, 120), "pink")
 #: Widths in screen pixels.
 SAMPLE_PX = 4.0
 CHOSEN_PX = 7.0
+#: A picking method's candidates that it set aside: thin, and faded towards white by this much.
+CANDIDATE_PX = 1.5
+CANDIDATE_FADE = 0.6
 PATH_PX = 4.0
 PREVIOUS_PX = 5.0
 #: Diameter of the dot at each window's end, metres.
@@ -40,6 +49,35 @@ def method_color(method: str) -> tuple[int, int, int]:
 
 def color_name(method: str) -> str:
     return METHOD_COLORS.get(method, ((120, 120, 120), "grey"))[1]
+
+
+def faint(color) -> tuple[int, int, int]:
+    """`color` faded towards white (the set-aside candidates' stroke)."""
+    rgb = np.asarray(color, dtype=float)
+    return tuple(int(round(v)) for v in rgb + CANDIDATE_FADE * (255.0 - rgb))
+
+
+def selection_legend(
+    method: str, label: str, n: int, selection, compare: bool = False
+) -> list[str]:
+    """The legend lines of a set drawn with a `Selection` (N = `n` ranked candidates), one per
+    stroke that is drawn."""
+    colour = color_name(method)
+    kept = max(1, min(int(selection.kept), n))
+    pick = "would execute (Compare)" if compare else "executed"
+    lines = [f"{colour}, thickest: the window {label} {pick}"]
+    if kept == n and n > 1:
+        lines.append(
+            f"{colour}: the other {n - 1} of its {n} candidates (no previous window to keep "
+            "by: all stay in the running)"
+        )
+    elif kept > 1:
+        lines.append(
+            f"{colour}: the {kept - 1} other candidates it kept (closest to the previous window)"
+        )
+    if n > kept:
+        lines.append(f"faint {colour}, thin: the {n - kept} of its {n} candidates it set aside")
+    return lines
 
 
 def window_segments(windows: np.ndarray) -> np.ndarray:
@@ -71,6 +109,8 @@ class PlanOverlay:
         self._nodes: dict[str, object] = {}
         #: Line segments (or dots, labels) per drawn set: what is on screen, for tests.
         self.visible_sets: dict[str, int] = {}
+        #: (RGB, screen px) of each drawn line set, for tests.
+        self.strokes: dict[str, tuple[tuple[int, ...], float]] = {}
         self._plan: Plan | None = None
 
     def set_offset(self, offset: np.ndarray) -> None:
@@ -94,6 +134,7 @@ class PlanOverlay:
             thickness_units="screen",
         )
         self.visible_sets[key] = len(segments)
+        self.strokes[key] = (tuple(int(v) for v in color), float(px))
 
     def _dots(self, key: str, points: np.ndarray, color) -> None:
         self._nodes[key] = self.server.scene.add_point_cloud(
@@ -120,17 +161,36 @@ class PlanOverlay:
         if node is not None:
             node.remove()
         self.visible_sets.pop(key, None)
+        self.strokes.pop(key, None)
 
     def _show_set(
-        self, key: str, method: str, label: str, samples: np.ndarray | None, lift: float
+        self,
+        key: str,
+        method: str,
+        label: str,
+        samples: np.ndarray | None,
+        lift: float,
+        selection=None,
     ) -> None:
         if samples is None or len(samples) == 0:
-            for part in ("", "_chosen", "_ends", "_label"):
+            for part in ("", "_chosen", "_candidates", "_ends", "_label"):
                 self._clear(key + part)
             return
         samples = np.asarray(samples)
-        self._lines(key, window_segments(samples), method_color(method), SAMPLE_PX)
-        self._dots(key + "_ends", samples[:, -1, :3], method_color(method))
+        colour = method_color(method)
+        if selection is None:
+            self._clear(key + "_candidates")
+            self._lines(key, window_segments(samples), colour, SAMPLE_PX)
+            self._dots(key + "_ends", samples[:, -1, :3], colour)
+        else:
+            kept = max(1, min(int(selection.kept), len(samples)))
+            self._lines(
+                key + "_candidates", window_segments(samples[kept:]), faint(colour), CANDIDATE_PX
+            )
+            self._lines(key, window_segments(samples[:kept]), colour, SAMPLE_PX)
+            self._dots(key + "_ends", samples[:kept, -1, :3], colour)
+            if key != "samples":  # the running set's executed window is drawn by show_plan
+                self._lines(key + "_chosen", window_segments(samples[:1]), colour, CHOSEN_PX)
         # Beside the bundle's end, the two methods' labels `lift` apart so they never overlap.
         ends = samples[:, -1, :3]
         self._label(key + "_label", label, ends.mean(axis=0) + [0.03, 0.0, lift])
@@ -149,7 +209,12 @@ class PlanOverlay:
                         self._clear(key)
                 return
             self._show_set(
-                "samples", plan.method, labels.get(plan.method, plan.method), plan.samples, 0.03
+                "samples",
+                plan.method,
+                labels.get(plan.method, plan.method),
+                plan.samples,
+                0.03,
+                plan.selection,
             )
             # The window that is executed, drawn over its bundle.
             self._lines(
@@ -165,7 +230,10 @@ class PlanOverlay:
                 labels.get(compare or "", compare or ""),
                 plan.compare_samples if compare else None,
                 -0.03,
+                plan.compare_selection,
             )
+            if compare is None or plan.compare_selection is None:
+                self._clear("compare_chosen")
             if plan.prev_window is None:
                 self._clear("previous")
             else:

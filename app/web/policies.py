@@ -24,7 +24,9 @@ LABEL_METHODS = {label: method for method, label in METHOD_LABELS.items()}
 
 
 def compare_partner(method: str) -> str:
-    """The policy whose samples `Compare` overlays: the other of the two diffusion methods."""
+    """The policy whose samples `Compare` overlays: the other of the two diffusion methods;
+    for BID (Diffusion Policy decoded statefully without training), Diff-Control, the
+    stateful method it is the training-free rival of."""
     return "diffusion_policy" if method == "diff_control" else "diff_control"
 
 

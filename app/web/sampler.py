@@ -10,6 +10,15 @@ thread empties (`take`); nothing here draws.
 
 The cosine toy's samples are jobs on the same worker (`submit`), so no sampling runs on
 viser's callback threads.
+
+A method that picks its window among candidates (BID, `policy.bid.BidPolicy`) records its last
+decision on its sampler (`last_decision`). For the running one, the decision that produced the
+executed window is taken on the simulation thread when the request is made (before anything
+else can sample) and its N candidates, ranked, become the plan's windows, with a `Selection`
+saying which were kept; no extra sample is drawn for it. A Compare partner that picks is asked
+for one decision here, shown the same way. The worker's executors of such a method have a
+policy object of their own (the same weights), so its decisions never overwrite the running
+executor's.
 """
 
 from __future__ import annotations
@@ -22,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from app.web.frame import Plan
+from app.web.frame import Plan, Selection
 
 
 @dataclass(frozen=True)
@@ -80,8 +89,12 @@ class OverlaySampler:
 
     # ---- the robot tasks' overlays ------------------------------------------------------
     def request(self, request: OverlayRequest) -> None:
-        """Sample for `request` when the worker is free (replacing an older overlay job)."""
-        self.submit("overlay", lambda: self._sample(request))
+        """Sample for `request` when the worker is free (replacing an older overlay job).
+
+        Called on the simulation thread right after the replan: the running policy's decision
+        (if it picks among candidates) is taken here, while it is the executed window's."""
+        decision = last_decision(request.policy)
+        self.submit("overlay", lambda: self._sample(request, decision))
 
     def reseed(self, seed: int) -> None:
         """Seed the extra samples' generators (at each Run: the same episode seed gives the
@@ -105,11 +118,15 @@ class OverlaySampler:
             error, self._error = self._error, None
             return error
 
-    def _sample(self, req: OverlayRequest) -> None:
+    def _sample(self, req: OverlayRequest, decision=None) -> None:
         # Writable copies: torch warns about read-only arrays (the plan's are frozen).
         prev = None if req.plan.prev_window is None else np.array(req.plan.prev_window)
-        more = None
-        if req.more > 0:
+        more = candidates = selection = None
+        if decision is not None:
+            candidates, selection = ranked_candidates(decision)
+            if not np.array_equal(candidates[0], req.plan.samples[0]):
+                candidates = selection = None  # not the decision of the executed window
+        if candidates is None and req.more > 0:
             executor = self._executor(req.policy)
             more = executor.sample(
                 req.observation,
@@ -117,20 +134,30 @@ class OverlaySampler:
                 prev_window=prev,
                 denoising_steps=clamp_denoising(executor.policy, req.denoising_steps),
             )
-        compare = None
+        compare = compare_selection = None
         if req.compare is not None:
             executor = self._executor(req.compare)
+            picks = hasattr(executor.sampler, "last_decision")
             try:
                 compare = executor.sample(
                     req.observation,
-                    req.more + 1,
+                    1 if picks else req.more + 1,  # one decision shows all its candidates
                     prev_window=prev,
                     denoising_steps=clamp_denoising(executor.policy, req.denoising_steps),
                 )
+                if picks and executor.sampler.last_decision is not None:
+                    compare, compare_selection = ranked_candidates(executor.sampler.last_decision)
             except Exception as exc:  # the run goes on without Compare's windows
                 with self._cond:
                     self._error = f"Compare could not sample ({exc})."
-        plan = req.plan.with_samples(more, req.compare_method, compare)
+        plan = req.plan.with_samples(
+            more,
+            req.compare_method,
+            compare,
+            candidates=candidates,
+            selection=selection,
+            compare_selection=compare_selection,
+        )
         with self._cond:
             self._result = (req.run_id, plan)
 
@@ -183,9 +210,31 @@ class OverlaySampler:
                     self._cond.notify_all()
 
 
+def last_decision(executor):
+    """The last decision of an executor whose sampler picks among candidates (BID's
+    `last_decision`: candidates (B, N, W, A), order (B, N), kept (B, K)), else None."""
+    return getattr(getattr(executor, "sampler", None), "last_decision", None)
+
+
+def ranked_candidates(decision, row: int = 0) -> tuple[np.ndarray, Selection]:
+    """(N, W, A) the candidates of decision `row` in rank order (the executed one first, then
+    the other kept ones), and the `Selection` that says how many were kept."""
+    order = np.asarray(decision.order[row].cpu(), dtype=np.int64)
+    windows = np.asarray(decision.candidates[row].cpu(), dtype=np.float32)[order]
+    kept = int(decision.kept.shape[1])
+    return windows, Selection(kept=min(kept, len(order)), order=tuple(int(i) for i in order))
+
+
 def _stateless_executor(source):
     """A second executor around the same weights: `sample(obs, N, prev_window=None)` on it
-    means "no history", as at an episode start."""
+    means "no history", as at an episode start. A policy that keeps per-call state (BID's
+    `last_decision`) gets an object of its own around the same networks."""
     from policy.runner import WindowExecutor
 
-    return WindowExecutor(source.policy, device=source.device, seed=0)
+    policy = source.policy
+    if hasattr(policy, "last_decision"):
+        from policy.bid import BidPolicy
+
+        if isinstance(policy, BidPolicy):
+            policy = BidPolicy(policy.strong, policy.weak, policy.options)
+    return WindowExecutor(policy, device=source.device, seed=0)

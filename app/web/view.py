@@ -17,7 +17,7 @@ from viser import _messages
 
 from app.web.frame import Frame
 from app.web.mjviser import MjScene
-from app.web.overlays import PlanOverlay
+from app.web.overlays import PlanOverlay, color_name, selection_legend
 from app.web.panel import VIEWS, Panel
 from app.web.policies import METHOD_LABELS
 from app.web.streaming import BROWSER_REPORT_JS, FRAME_MARKER_ID, frame_marker_html
@@ -72,6 +72,7 @@ class DemoView:
         self._lock = threading.Lock()
         self.frames_drawn = 0
         self.last_frame: Frame | None = None
+        self._legend_plan = None
 
         gui = server.gui
         # Every page reports how fast it draws into this hidden widget (see streaming.py).
@@ -133,9 +134,37 @@ class DemoView:
                 self.overlay.show_path(path)
             self.overlay.show_plan(frame.plan, METHOD_LABELS)
             self.panel.draw(frame)
+            if frame.plan is not self._legend_plan:
+                self._legend_plan = frame.plan
+                self._show_selection_legend(frame.plan)
             self.marker.content = frame_marker_html(frame.seq)
             self.frames_drawn += 1
             self.last_frame = frame
+
+    def _show_selection_legend(self, plan) -> None:
+        """In the panel's legend, a set drawn with a `Selection` (BID's candidates) gets one
+        line per stroke drawn (see `overlays.selection_legend`) instead of the plain one."""
+        if plan is None or (plan.selection is None and plan.compare_selection is None):
+            return
+        sets = [(plan.method, plan.samples, plan.selection, False)]
+        if plan.compare_method is not None and plan.compare_samples is not None:
+            sets.append((plan.compare_method, plan.compare_samples, plan.compare_selection, True))
+        lines = self.panel.legend.content.split("\n")
+        for method, samples, selection, compare in sets:
+            if selection is None:
+                continue
+            label = METHOD_LABELS.get(method, method)
+            ours = [
+                f"- {line}"
+                for line in selection_legend(method, label, len(samples), selection, compare)
+            ]
+            plain = f"- {color_name(method)}: {label}'s "
+            at = next((i for i, line in enumerate(lines) if line.startswith(plain)), None)
+            if at is None:
+                lines[int(compare) : int(compare)] = ours
+            else:
+                lines[at : at + 1] = ours
+        self.panel.legend.content = "\n".join(line for line in lines if line)
 
     def backlog(self) -> int:
         """Messages the slowest connected page has not yet been sent (0 if it cannot be
