@@ -908,3 +908,29 @@ def test_cosine_view_with_the_shipped_checkpoints_shows_figure_2():
         assert right["diffusion_policy"] / total < 0.8, right
     finally:
         app.stop()
+
+
+def test_typing_hit_the_drum_twice_makes_two_strikes_and_the_readout_says_2_of_2():
+    """The count in the instruction is the count struck: the episode's env asks for it."""
+    app = DemoApp(
+        task="drum",
+        port=0,
+        stream_hz=5.0,
+        policies=PolicyBook(availability=fake_availability, loader=loader),
+    )
+    try:
+        panel, session = app.panel, app.session
+        panel.policy.value = "Expert"
+        panel.compare.value = False
+        panel.instruction.value = "hit the drum twice"
+        assert panel.on_run(), panel.feedback.content
+        wait_for(lambda: session.frame.status != "running", timeout=120, what="the run to end")
+        frame = session.sync()
+        assert frame.status == "success", frame.status
+        assert frame.hits == 2 and frame.target_hits == 2
+        panel.draw(frame)
+        assert panel.hits.value == "2 of 2"
+        panel.instruction.value = "hit the drum seven times"
+        assert not panel.on_run() and "cannot honour 7" in panel.feedback.content
+    finally:
+        app.stop()

@@ -328,7 +328,8 @@ class Panel:
             return
         self.status.value = frame.status
         if frame.hits is not None:
-            self.hits.value = f"{frame.hits} of {TARGET_HITS}"
+            asked = TARGET_HITS if frame.target_hits is None else frame.target_hits
+            self.hits.value = f"{frame.hits} of {asked}"
         self.duck_height.value = (
             "" if frame.duck_height is None else f"{100 * frame.duck_height:.1f}"
         )
