@@ -58,6 +58,9 @@ def run(args: argparse.Namespace) -> int:
 
     set_inference_threads()  # 1 thread unless DIFFCONTROL_THREADS: see docs/bench.md
 
+    from functools import partial
+
+    from app.checkpoints import load_executor
     from app.web.access import choose_port, is_loopback
     from app.web.policies import PolicyBook
     from app.web.server import DemoApp
@@ -75,13 +78,15 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
+    fast_loader = partial(load_executor, fast=True)
     try:
         app = DemoApp(
             task=args.task,
             host=args.host,
             port=port,
             stream_hz=args.stream_hz,
-            policies=PolicyBook(device=args.device),
+            # the fast path (policy.fast; eager where none can be built, said once)
+            policies=PolicyBook(device=args.device, loader=fast_loader),
         )
     except OSError as exc:
         raise CliError(f"could not start the server on {args.host}:{port}: {exc}") from None

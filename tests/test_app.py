@@ -605,7 +605,9 @@ def replace_compare(plan):
 
 def test_execution_gap_readout_is_the_papers(duck):
     """The readout is |new[0] - prev[h - 1]|: the last executed action of the previous window
-    against the first of the next one (Table II's definition), in cm."""
+    against the first of the next one (Table II's definition), in cm. The demo replans
+    asynchronously: a window that took d steps to arrive takes over at its action d, after
+    the previous window's action h + d - 1 (d = 0: Table II's)."""
     panel, session = duck.panel, duck.session
     panel.policy.value = "Diffusion Policy"
     panel.samples.value = 1
@@ -620,9 +622,11 @@ def test_execution_gap_readout_is_the_papers(duck):
     click(panel.pause)
     frame = session.sync()
     plan, h = frame.plan, 8
-    expected = np.linalg.norm(plan.samples[0, 0, :3] - plan.prev_window[h - 1, :3]) * 100
+    assert frame.asynchronous and frame.delay_steps == plan.delay_steps
+    d, last = plan.delay_steps, min(h + plan.delay_steps - 1, 15)
+    expected = np.linalg.norm(plan.samples[0, d, :3] - plan.prev_window[last, :3]) * 100
     # Windows of an untrained policy jump: h - 1 and h give clearly different gaps.
-    other = np.linalg.norm(plan.samples[0, 0, :3] - plan.prev_window[h, :3]) * 100
+    other = np.linalg.norm(plan.samples[0, d, :3] - plan.prev_window[last + 1, :3]) * 100
     assert abs(expected - other) > 0.05
     assert float(panel.gap.value) == pytest.approx(expected, abs=0.006)
     click(panel.reset)
@@ -934,3 +938,43 @@ def test_typing_hit_the_drum_twice_makes_two_strikes_and_the_readout_says_2_of_2
         assert not panel.on_run() and "cannot honour 7" in panel.feedback.content
     finally:
         app.stop()
+
+
+def test_the_world_keeps_real_time_while_a_slow_policy_samples():
+    """A policy that takes 0.35 s a window (3.5 control ticks). Asynchronously (the demo)
+    the world goes on at real time while it samples, each window takes over the 4 or so
+    steps after its request and none comes late; synchronously the world waits for it."""
+    from app.web.session import Session
+    from policy.runner import WindowExecutor
+
+    class Slow:
+        def __init__(self, policy):
+            self.policy = policy
+
+        def sample(self, *args, **kwargs):
+            time.sleep(0.35)
+            return self.policy.sample(*args, **kwargs)
+
+    def slow_loader(task, method, device="cpu"):
+        policy = tiny_executor(task, method, device).policy
+        return WindowExecutor(policy, device=device, seed=0, sampler=Slow(policy))
+
+    factors = {}
+    for asynchronous in (True, False):
+        books = PolicyBook(availability=fake_availability, loader=slow_loader)
+        session = Session("drum", policies=books, stream_hz=0, asynchronous=asynchronous)
+        try:
+            session.start()
+            session.set_options(num_samples=1, compare=False)
+            session.request_run("diff_control", "hit the drum three times", np.zeros(384))
+            session.sync()
+            wait_for(lambda s=session: s.frame.replans >= 4, timeout=60, what="4 replans")
+            frame = session.sync()
+            factors[asynchronous] = frame.realtime_factor
+            assert frame.asynchronous == asynchronous
+            if asynchronous:
+                assert frame.late_windows == 0 and 3 <= frame.delay_steps <= 7
+                assert frame.latency_ms >= 350
+        finally:
+            session.stop()
+    assert factors[True] > 0.9 and factors[False] < 0.85, factors

@@ -53,6 +53,9 @@ class Plan:
         step: control step of the episode at which it was made.
         target: (3,) the task's target at that step (the drum head, the duck), or None.
         complete: False while the extra samples are still being drawn on the sampler thread.
+        delay_steps: asynchronous replanning: control steps from the request (`step`, the
+            observation) to the step the executed window took over; its first `delay_steps`
+            actions were not run (the previous window's ran meanwhile). 0 when synchronous.
         selection: with a method that picks among candidates (BID), how it picked: `samples`
             are then its candidates ranked (see `Selection`); None otherwise.
         compare_selection: the same for `compare_samples`.
@@ -66,6 +69,7 @@ class Plan:
     step: int = 0
     target: np.ndarray | None = None
     complete: bool = True
+    delay_steps: int = 0
     selection: Selection | None = None
     compare_selection: Selection | None = None
 
@@ -114,11 +118,17 @@ class Frame:
         hint: what the page says when the world or the browser cannot keep up (markdown).
         steps, elapsed: control steps and simulated seconds of the episode.
         hits, duck_height: the task's progress (None where it does not apply).
+        target_hits: the drum's strikes asked for by the episode's instruction (None off the
+            drum).
         execution_gap_cm: the last replan's gap (the paper's: the last executed action of the
             previous window against the first action of the new one), cm.
         latency_ms: the last replan's sampling time of the executed window.
-        replans, late_windows: replans of the run, and those whose executed window took longer
-            than a control tick (the world waited for it).
+        delay_steps: asynchronous replanning: control steps the last window took to arrive
+            (the previous window's actions ran meanwhile); None before one arrived.
+        asynchronous: the world replans without waiting for the policy.
+        replans, late_windows: replans of the run, and those whose window came late:
+            asynchronously, after the window being executed ran out (the arm held still);
+            synchronously, after more than a control tick (the world waited for it).
         realtime_factor: simulated over wall-clock time over the last two seconds of a run.
         stream_hz: frames per second sent to the browsers now (0: paused).
         browser_hz: the slowest connected browser's measured drawing rate (None: unknown).
@@ -145,9 +155,12 @@ class Frame:
     steps: int = 0
     elapsed: float = 0.0
     hits: int | None = None
+    target_hits: int | None = None
     duck_height: float | None = None
     execution_gap_cm: float | None = None
     latency_ms: float | None = None
+    delay_steps: int | None = None
+    asynchronous: bool = False
     replans: int = 0
     late_windows: int = 0
     realtime_factor: float | None = None

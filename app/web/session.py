@@ -123,6 +123,10 @@ class Session:
             the world never waits for what it does not execute.
         pause_when: `pause_when(plan, info) -> bool`, checked when a replan's windows are
             complete; True pauses the world there (scripts that stop at a moment).
+        asynchronous: replan without waiting (`app.episode`'s asynchronous replanning: the
+            next window samples on the executor's worker while the current one runs, so the
+            world never waits for the policy). Default: on, except with `wait_for_overlays`
+            (screenshots: synchronous windows do not depend on how fast the machine is).
     """
 
     def __init__(
@@ -135,6 +139,7 @@ class Session:
         expert: Callable = default_expert,
         wait_for_overlays: bool = False,
         pause_when: Callable | None = None,
+        asynchronous: bool | None = None,
     ) -> None:
         if task not in TASKS:
             raise ValueError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
@@ -142,10 +147,11 @@ class Session:
         self.view = view
         self.rate = StreamRate(stream_hz)
         self.browsers = BrowserReports()
-        self.sampler = OverlaySampler()
+        self.sampler = OverlaySampler(make_executor=_overlay_executor)
         self._make_env = make_env
         self._make_expert = expert
         self.wait_for_overlays = wait_for_overlays
+        self.asynchronous = (not wait_for_overlays) if asynchronous is None else asynchronous
         self.pause_when = pause_when
         self._waiting_for: int | None = None  # the run whose overlay the world waits for
         self._commands: queue.Queue[tuple[Callable, tuple, Future]] = queue.Queue()
@@ -174,6 +180,7 @@ class Session:
         self.path: list[np.ndarray] = []
         self.execution_gap_cm: float | None = None
         self.latency_ms: float | None = None
+        self.delay_steps: int | None = None
         self.replans = 0
         self.late_windows = 0
         self.realtime_factor: float | None = None
@@ -369,9 +376,12 @@ class Session:
             steps=self.steps,
             elapsed=self.steps * self.control_dt,
             hits=int(info["hits"]) if "hits" in info else None,
+            target_hits=int(info["target_hits"]) if "target_hits" in info else None,
             duck_height=float(info["duck_height"]) if "duck_height" in info else None,
             execution_gap_cm=self.execution_gap_cm,
             latency_ms=self.latency_ms,
+            delay_steps=self.delay_steps,
+            asynchronous=self.asynchronous,
             replans=self.replans,
             late_windows=self.late_windows,
             realtime_factor=self.realtime_factor,
@@ -395,6 +405,15 @@ class Session:
         """What the page says when the world or the page cannot keep up, and what helps."""
         lines = []
         rtf = self.realtime_factor
+        if self.status == "running" and self.asynchronous and self.replans >= 4:
+            if self.late_windows * 4 > self.replans:
+                lines.append(
+                    f"{self.late_windows} of {self.replans} windows came late (a replan takes "
+                    f"{self.latency_ms:.0f} ms, more than the {1000 * self.control_dt * 8:.0f} "
+                    "ms a window lasts): the arm held still while it waited. Fewer "
+                    "**Samples**, **Compare** off or fewer **Denoising steps** help; so does a "
+                    "quieter machine."
+                )
         if self.status == "running" and rtf is not None and rtf < SLOW_REALTIME:
             latency = (
                 "" if self.latency_ms is None else f" (a replan takes {self.latency_ms:.0f} ms)"
@@ -467,6 +486,7 @@ class Session:
         self.path = []
         self.execution_gap_cm = None
         self.latency_ms = None
+        self.delay_steps = None
         self.replans = 0
         self.late_windows = 0
         self.realtime_factor = None
@@ -506,7 +526,14 @@ class Session:
             self._reset()  # a run already went in this world: a new episode
             occlude, moved = False, None
         encoder = None if embedding is None else _FixedEmbedding(embedding)
-        episode = Episode(self.env, driver, self.seed, instruction=instruction, encoder=encoder)
+        episode = Episode(
+            self.env,
+            driver,
+            self.seed,
+            instruction=instruction,
+            encoder=encoder,
+            asynchronous=self.asynchronous,
+        )
         # What the person set up before pressing Run carries into the episode.
         if moved is not None:
             episode.move_duck(moved)
@@ -604,9 +631,14 @@ class Session:
         draw the rest (N - 1 more, Compare's N) and show the complete set when it is ready."""
         self.latency_ms = float(plan.latency_ms)
         self.replans += 1
-        # The world waits for the executed window: one that takes longer than a control tick
-        # came late (the robot would have stood still that long).
-        if self.latency_ms > 1000.0 * self.control_dt:
+        if run.episode.asynchronous:
+            # The world never waits: a window is late if it came after the one being executed
+            # ran out (the arm held its last action meanwhile).
+            self.delay_steps = int(plan.delay_steps)
+            self.late_windows = run.episode.late_windows
+        elif self.latency_ms > 1000.0 * self.control_dt:
+            # The world waits for the executed window: one that takes longer than a control
+            # tick came late (the robot would have stood still that long).
             self.late_windows += 1
         target = info_before.get("target_pos")
         drawn = Plan(
@@ -616,6 +648,7 @@ class Session:
             step=plan.step,
             target=frozen(target),
             complete=False,
+            delay_steps=int(plan.delay_steps),
         )
         options = self.options
         # The next replan samples with the panel's newest settings.
@@ -665,6 +698,18 @@ class Session:
         if self.pause_when is not None and self.status == "running":
             if self.pause_when(plan, self.info):
                 self._set_paused(True)
+
+
+def _overlay_executor(source):
+    """The overlay sampler's executor around `source`'s weights: it shares `source`'s fast
+    path (`policy.fast`, built once per checkpoint) unless the policy keeps per-call state
+    (BID's decisions), where the sampler's own default is used."""
+    from app.web import sampler as overlay
+    from policy.runner import WindowExecutor
+
+    if source.sampler is source.policy or hasattr(source.policy, "last_decision"):
+        return overlay._stateless_executor(source)
+    return WindowExecutor(source.policy, device=source.device, seed=0, sampler=source.sampler)
 
 
 def _first_method(available: dict[str, str | None], task: str) -> str:
