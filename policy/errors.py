@@ -14,4 +14,9 @@ class CheckpointError(PolicyError):
 
 
 class DatasetError(PolicyError):
-    """A dataset that is missing, empty, corrupt or lacks a key the policy needs."""
+    """A dataset that is missing, empty, corrupt or lacks a key the policy needs.
+
+    Training's error, raised while a store is read; `scenes.errors.DatasetError` is
+    collection's, raised while one is written. Two on purpose (the layers never import each
+    other); see that class.
+    """

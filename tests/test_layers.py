@@ -44,3 +44,16 @@ def test_ruff_passes(args):
     ruff = shutil.which("ruff") or str(Path(sys.executable).parent / "ruff")
     proc = subprocess.run([ruff, *args], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout[-3000:]
+
+
+def test_each_layer_has_its_own_dataset_error_and_the_cli_prints_both():
+    # Two classes on purpose (scenes/errors.py): collection's and training's, each under its
+    # own layer's base, since neither layer may import the other.
+    from app.cli import _is_user_error
+    from policy.errors import DatasetError as ReadError
+    from policy.errors import PolicyError
+    from scenes.errors import DatasetError as WriteError
+    from scenes.errors import SceneError
+
+    assert issubclass(ReadError, PolicyError) and issubclass(WriteError, SceneError)
+    assert _is_user_error(ReadError("x")) and _is_user_error(WriteError("x"))
