@@ -4,7 +4,8 @@ colours come from `app.catalogue`.
 
 - `execution_gap_figure`: the paper's smoothness measure per method and task, mean +- se (cm).
 - `sampling_figure`: the drum's hover pose (the paper's Fig. 8): sampled windows' z over the
-  window's steps, one panel per method and moment.
+  window's steps, one panel per method and moment; for a method that picks among candidates
+  (BID), a panel of one of its decisions beside it (candidates, kept, executed).
 - `perturbation_figure`: duck success with the camera blocked (Fig. 7 right) or the duck
   moved mid-episode, beside the unperturbed success and the paper's number.
 - `success_figure`: Table II's success rates beside the paper's.
@@ -29,6 +30,9 @@ from app import catalogue  # noqa: E402
 
 OURS_COLOUR = "#4c72b0"
 PAPER_COLOUR = "#999999"
+#: The strokes of a picking method's decision: (line width, alpha) of the candidates it set
+#: aside, of the ones it kept and of the one it executed.
+DECISION_STROKES = {"candidates": (0.7, 0.3), "kept": (1.6, 0.85), "executed": (3.0, 1.0)}
 
 
 def _label(name: str) -> str:
@@ -85,6 +89,30 @@ def execution_gap_figure(
     return _save(fig, path)
 
 
+def decision_panel(ax, data: Mapping) -> dict[str, int]:
+    """Draw one decision of a picking method (BID) on `ax`: the candidates it set aside thin
+    and faint, the other kept ones medium, the executed one thick (`DECISION_STROKES`).
+
+    `data`: a moment's "decision" ({"candidates_z_cm": (N, W) ranked, executed first, "kept":
+    K, and the strike shares over all decisions}). Returns the lines drawn per stroke."""
+    ranked = np.asarray(data["candidates_z_cm"], dtype=float)
+    kept = max(1, min(int(data["kept"]), len(ranked)))
+    steps = np.arange(ranked.shape[1])
+    drawn = {"candidates": 0, "kept": 0, "executed": 0}
+    groups = (
+        ("candidates", ranked[kept:], f"{len(ranked) - kept} set aside"),
+        ("kept", ranked[1:kept], f"{kept - 1} other kept"),
+        ("executed", ranked[:1], "executed"),
+    )
+    for stroke, windows, label in groups:
+        lw, alpha = DECISION_STROKES[stroke]
+        for k, z in enumerate(windows):
+            ax.plot(steps, z, color=OURS_COLOUR, lw=lw, alpha=alpha,
+                    label=label if k == 0 else None)  # fmt: skip
+            drawn[stroke] += 1
+    return drawn
+
+
 def sampling_figure(
     sampling: Mapping[str, Mapping[str, Mapping]],
     methods: Sequence[str],
@@ -95,34 +123,58 @@ def sampling_figure(
     Args:
         sampling: method -> moment -> {"samples_z_cm": (N, W) list, "expert_z_cm": (W,) list,
             "strike_fraction": float, "strike_below_cm": float, "label": str}; z is the
-            commanded tool height above the drum head in cm. Each moment is one row.
+            commanded tool height above the drum head in cm. Each moment is one row. A
+            method whose moments have a "decision" (BID, see `app.reproduce.drum_sampling`)
+            gets a second column beside its own: the first of its decisions
+            (`decision_panel`) with the strike shares over all of them.
         methods: the column order (methods missing from `sampling` are left out).
     """
     methods = [m for m in methods if m in sampling]
     moments = list(next(iter(sampling.values()))) if methods else []
-    rows, cols = max(len(moments), 1), max(len(methods), 1)
+    columns = []
+    for method in methods:
+        columns.append((method, False))
+        if all("decision" in sampling[method][moment] for moment in moments):
+            columns.append((method, True))
+    rows, cols = max(len(moments), 1), max(len(columns), 1)
     fig, axes = plt.subplots(
         rows, cols, figsize=(2.7 * cols + 0.6, 2.4 * rows + 0.6), sharex=True, sharey=True,
         squeeze=False,
     )  # fmt: skip
-    for c, method in enumerate(methods):
+    for c, (method, one_decision) in enumerate(columns):
         for r, moment in enumerate(moments):
             ax = axes[r][c]
             data = sampling[method][moment]
             samples = np.asarray(data["samples_z_cm"], dtype=float)
             steps = np.arange(samples.shape[1])
-            for k, z in enumerate(samples):
-                ax.plot(steps, z, color=OURS_COLOUR, alpha=0.55, lw=1.2,
-                        label="sampled windows" if k == 0 else None)  # fmt: skip
+            if one_decision:
+                d = data["decision"]
+                decision_panel(ax, d)
+                text = (
+                    f"strike, over {d['decisions']} decisions:\n"
+                    f"{round(100 * d['candidate_strike_fraction'])}% of candidates, "
+                    f"{round(100 * d['kept_strike_fraction'])}% of kept"
+                )
+            else:
+                for k, z in enumerate(samples):
+                    ax.plot(steps, z, color=OURS_COLOUR, alpha=0.55, lw=1.2,
+                            label="sampled windows" if k == 0 else None)  # fmt: skip
+                text = f"strike in {round(100 * data['strike_fraction'])}% of samples"
             ax.plot(steps, data["expert_z_cm"], "k--", lw=1.2, label="expert")
             ax.axhline(data["strike_below_cm"], color="red", lw=0.6, ls=":")
             ax.axhline(0.0, color="grey", lw=0.8)
-            ax.text(
-                0.03, 0.04, f"strike in {round(100 * data['strike_fraction'])}% of samples",
-                transform=ax.transAxes, fontsize=7.5,
-            )  # fmt: skip
-            if r == 0:
-                ax.set_title(_label(method))
+            ax.text(0.03, 0.04, text, transform=ax.transAxes, fontsize=7.5)
+            if one_decision and r == 0:
+                d = data["decision"]
+                ax.set_title(f"{_label(method)}: one decision\n"
+                             f"({d['candidates']} candidates, {d['kept']} kept)",
+                             fontsize=9.5)  # fmt: skip
+                ax.legend(fontsize=6.5, frameon=False, loc="upper right")
+            elif r == 0:
+                title = _label(method)
+                if "decision" in data:
+                    title += " (executed windows)"
+                ax.set_title(title, fontsize=10 if "decision" in data else None)
             if c == 0:
                 ax.set_ylabel(f"{data['label']}\nz above head (cm)", fontsize=8.5)
             if r == rows - 1:
@@ -131,8 +183,15 @@ def sampling_figure(
     if methods:
         axes[0][0].legend(fontsize=7, frameon=False, loc="upper right")
     n = len(sampling[methods[0]][moments[0]]["samples_z_cm"]) if methods else 0
+    pickers = [_label(m) for m, one in columns if one]
+    picking = (
+        f"; {', '.join(pickers)}: the window executed in each of {n} decisions, "
+        "and the first decision's candidates"
+        if pickers
+        else ""
+    )
     fig.suptitle(
-        f"Drum at the hover pose: {n} sampled windows per method\n"
+        f"Drum at the hover pose: {n} sampled windows per method{picking}\n"
         "dashed: the expert's own window; red dotted: strike threshold",
         fontsize=10,
     )

@@ -270,12 +270,21 @@ def hover_moments(image_size: int, seed: int | None = None) -> dict:
 
 
 MOMENT_LABELS = {"before": "before 1st strike", "after": "after 3rd strike"}
+#: Bump when a cached sampling piece would no longer hold what the figure draws (2: a picking
+#: method's decisions, BID's candidates and kept windows, are recorded).
+SAMPLING_VERSION = 2
 
 
 def drum_sampling(executor, moments: dict, num_samples: int, seed: int) -> dict:
     """`num_samples` windows per moment from `executor`, conditioned (if it reads history) on
     the expert's previous window. z is reported in cm above the drum head; a sample "strikes"
-    if its z goes below half way between the hover height and the head."""
+    if its z goes below half way between the hover height and the head.
+
+    For a method that picks its window among candidates (BID: each sample is one decision, the
+    window it executes out of its N candidates; its sampler's `last_decision`), a moment also
+    gets "decision": the first decision's candidates ranked (the executed one first, then the
+    other kept ones), how many were kept, and over all the decisions the share of candidates,
+    of kept candidates and of executed windows that strike."""
     import numpy as np
 
     from app.observation import policy_obs
@@ -293,6 +302,7 @@ def drum_sampling(executor, moments: dict, num_samples: int, seed: int) -> dict:
         )
         z = (samples[:, :, 2] - head) * 100.0
         threshold = (m["hover_z"] - head) * 100.0 / 2.0
+        decision = _decision_record(executor, z, head, threshold)
         out[name] = {
             "label": MOMENT_LABELS[name],
             "step": m["step"],
@@ -303,7 +313,36 @@ def drum_sampling(executor, moments: dict, num_samples: int, seed: int) -> dict:
             "strike_fraction": float(np.mean(z.min(axis=1) < threshold)),
             "conditioned_on_prev_window": bool(executor.policy.uses_history),
         }
+        if decision is not None:
+            out[name]["decision"] = decision
     return out
+
+
+def _decision_record(executor, z_cm, head: float, threshold: float) -> dict | None:
+    """What a picking sampler's last call (one decision per sample) chose among, or None for a
+    method that does not pick. `z_cm`: (S, W) the executed windows' z, to check against."""
+    import numpy as np
+
+    decision = getattr(executor.sampler, "last_decision", None)
+    if decision is None or decision.candidates.shape[0] != len(z_cm):
+        return None
+    order = decision.order.cpu().numpy()
+    cand = (decision.candidates[..., 2].cpu().numpy() - head) * 100.0  # (S, N, W)
+    ranked = np.take_along_axis(cand, order[:, :, None], axis=1)
+    if not np.allclose(ranked[:, 0], z_cm, atol=1e-4):
+        raise RuntimeError("The sampler's last decision is not that of the sampled windows.")
+    kept = int(decision.kept.shape[1])
+    strikes = ranked.min(axis=2) < threshold  # (S, N)
+    return {
+        "candidates_z_cm": ranked[0].round(3).tolist(),
+        "candidates": int(ranked.shape[1]),
+        "kept": kept,
+        "decisions": int(ranked.shape[0]),
+        "weak_model": decision.weak is not None,
+        "candidate_strike_fraction": float(strikes.mean()),
+        "kept_strike_fraction": float(strikes[:, :kept].mean()),
+        "executed_strike_fraction": float(strikes[:, 0].mean()),
+    }
 
 
 # ---- running the pieces -----------------------------------------------------------------
@@ -317,7 +356,10 @@ def _run_piece(piece: Piece, seed: int, device: str, progress: bool, moments_for
     executor = load_executor(piece.task, piece.method, device=device, seed=seed)
     if piece.kind == "sampling":
         moments = moments_for(executor.config.image_size or 96)
-        return {"sampling": drum_sampling(executor, moments, piece.count, seed)}
+        return {
+            "sampling": drum_sampling(executor, moments, piece.count, seed),
+            "sampling_version": SAMPLING_VERSION,
+        }
     switches = EXPERIMENTS[piece.kind][0]
     request = EvalRequest(trials=piece.count, seed=seed, progress=progress, **switches)
     return {"metrics": evaluate_task(executor, piece.task, request)}
@@ -400,6 +442,9 @@ def run(args: argparse.Namespace) -> int:
             ckpt = checkpoints[piece.task][piece.method]
             path = _cache_path(cache, piece, seed, ckpt["fingerprint"])
             cached = None if args.fresh else _read_cache(path)
+            if piece.kind == "sampling" and cached is not None:
+                if cached.get("sampling_version", 1) != SAMPLING_VERSION:
+                    cached = None  # recorded before the figure drew what it draws now
             label = f"{piece.kind} {piece.method} on {piece.task}"
             if cached is not None:
                 bar.write(f"cached: {label} ({path.name})")

@@ -235,3 +235,82 @@ def test_the_counting_experiment_runs_every_count_and_writes_its_table_and_figur
     assert "Diffusion Policy" in table and "held-out N = 5" in table
     assert (out / "counts.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "counts.png" in results["figures"]
+
+
+def _tiny_bid_executor(candidates: int = 6, keep: int = 2):
+    """BID (backward coherence alone) around a tiny untrained Diffusion Policy, no language."""
+    from policy.bid import BidOptions, BidPolicy
+    from policy.config import PolicyConfig
+    from policy.registry import build_policy
+    from policy.runner import WindowExecutor
+
+    config = PolicyConfig(
+        method="diffusion_policy", task="drum", action_dim=7, window=16, execution_horizon=8,
+        state_dim=7, image_size=IMAGE_SIZE, lang_dim=None, vision_width=8,
+        method_options={"unet": {"down_dims": [16, 32], "step_embed_dim": 16},
+                        "num_train_timesteps": 20, "inference_steps": 3},
+    )  # fmt: skip
+    strong = build_policy(config)
+    rng = np.random.default_rng(0)
+    values = np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]) + 0.05 * rng.normal(size=(64, 7))
+    strong.fit_normalizers(values, values)
+    options = BidOptions(candidates=candidates, keep=keep, forward_contrast=False)
+    return WindowExecutor(BidPolicy(strong, None, options), seed=0)
+
+
+def _fake_moments() -> dict:
+    rng = np.random.default_rng(3)
+    pose = np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5], dtype=np.float32)
+    moment = {
+        "step": 20,
+        "obs": {"image": rng.integers(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8),
+                "ee_pose": pose},
+        "prev_window": np.tile(pose, (16, 1)),
+        "expert_window": np.tile(pose, (16, 1)),
+        "hover_z": 0.3,
+    }  # fmt: skip
+    return {"moments": {"before": moment, "after": moment}, "head_z": 0.25,
+            "instruction": "hit the drum three times", "seed": 0}  # fmt: skip
+
+
+def test_drum_sampling_records_bids_decisions_and_the_figure_draws_one(monkeypatch):
+    """BID's samples are its executed windows; each moment also holds the first decision's
+    ranked candidates and how many it kept, and the figure gives that decision a column in
+    three strokes: set-aside candidates thin, kept medium, executed thick."""
+    import matplotlib.pyplot as plt
+
+    from app import figures
+    from app.reproduce import drum_sampling
+
+    executor = _tiny_bid_executor(candidates=6, keep=2)
+    sampling = drum_sampling(executor, _fake_moments(), num_samples=3, seed=0)
+    for moment in ("before", "after"):
+        data = sampling[moment]
+        d = data["decision"]
+        assert np.asarray(data["samples_z_cm"]).shape == (3, 16)
+        assert np.asarray(d["candidates_z_cm"]).shape == (6, 16)
+        assert d["kept"] == 2 and d["candidates"] == 6 and d["decisions"] == 3
+        # The first ranked candidate is the first decision's executed window.
+        assert np.allclose(d["candidates_z_cm"][0], data["samples_z_cm"][0], atol=1e-3)
+        for key in ("candidate_strike_fraction", "kept_strike_fraction"):
+            assert 0.0 <= d[key] <= 1.0
+        assert d["executed_strike_fraction"] == data["strike_fraction"]
+
+    fig, ax = plt.subplots()
+    drawn = figures.decision_panel(ax, sampling["before"]["decision"])
+    assert drawn == {"candidates": 4, "kept": 1, "executed": 1}
+    widths = sorted({line.get_linewidth() for line in ax.get_lines()})
+    assert widths == sorted(w for w, _ in figures.DECISION_STROKES.values())
+    plt.close(fig)
+
+    # Beside BID's own column (its executed windows), a column of one decision.
+    plain = {k: {key: v for key, v in m.items() if key != "decision"} for k, m in sampling.items()}
+    shown = []
+    monkeypatch.setattr(figures, "_save", lambda fig, path: shown.append(fig))
+    figures.sampling_figure(
+        {"diffusion_policy": plain, "bid": sampling}, ["diffusion_policy", "bid"], "unused.png"
+    )
+    titles = [ax.get_title() for ax in shown[0].axes if ax.get_title()]
+    assert titles[0] == "Diffusion Policy" and titles[1] == "BID (executed windows)"
+    assert titles[2].startswith("BID: one decision") and len(shown[0].axes) == 6
+    plt.close(shown[0])
