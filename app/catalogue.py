@@ -176,6 +176,12 @@ class EvalRequest:
             is given (whose count it must be: `app.evaluate` reads it from the text).
         held_out: drum: draw each trial's instruction from the phrasings no demonstration
             uses (`scenes.drum_instructions.HELD_OUT_INSTRUCTIONS`).
+        asynchronous: robot tasks: replan asynchronously (`app.episode`): every window after
+            the first arrives `delay_steps` control steps after its request and takes over at
+            its action `delay_steps`, the previous window's actions running meanwhile.
+        delay_steps: the simulated inference delay of `asynchronous`, in control steps; None:
+            measured before the trials (ceil of the median sampling time over the control
+            period).
     """
 
     trials: int = 25
@@ -189,6 +195,8 @@ class EvalRequest:
     video_dir: str | None = None
     count: int | None = None
     held_out: bool = False
+    asynchronous: bool = False
+    delay_steps: int | None = None
 
 
 # ---- tasks -----------------------------------------------------------------------------------

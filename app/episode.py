@@ -722,8 +722,11 @@ def run_episodes(
     encoder=None,
     progress: bool = False,
     desc: str = "episodes",
+    asynchronous: bool = False,
+    delay_steps: int | None = None,
 ) -> list[EpisodeResult]:
-    """One `EpisodeResult` per seed, in one env made by `make_env()` (closed at the end)."""
+    """One `EpisodeResult` per seed, in one env made by `make_env()` (closed at the end);
+    `asynchronous` and `delay_steps` as `Episode`'s."""
     from tqdm.auto import tqdm
 
     env = make_env()
@@ -736,8 +739,13 @@ def run_episodes(
                 instruction=instruction,
                 encoder=encoder,
                 perturbations=perturbations,
+                asynchronous=asynchronous,
+                delay_steps=delay_steps,
             ).run()
             for seed in tqdm(seeds, desc=desc, disable=not progress)
         ]
     finally:
+        settle = getattr(driver, "settle", None)
+        if settle is not None:
+            settle()  # a window requested at a last step is still sampling
         env.close()

@@ -4,6 +4,9 @@ cosine: the toy's metrics (correct_mode_rate, mode_split, rmse, rollout_rmse).
 duck, drum: closed-loop rollouts in simulation (success_rate, durations, execution gaps), each
 an `app.episode.Episode` with the task's protocol (`app.catalogue.EvalProtocol`): the seeds,
 `--occlude` and `--move-duck`.
+--fast samples through `policy.fast`; --async replans asynchronously (the demo's closed loop)
+with a simulated inference delay, given (--delay-steps) or measured; the default is
+synchronous, Table II's protocol.
 With --json the last line of stdout is one JSON object {"task", "method", "metrics", ...}.
 """
 
@@ -72,6 +75,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="inference steps of the diffusion methods (default: the checkpoint's)",
     )
     p.add_argument("--steps", type=int, dest="old_steps", help=argparse.SUPPRESS)
+    p.add_argument(
+        "--fast",
+        action="store_true",
+        help="sample through the fast path (policy.fast: the same windows up to float "
+        "rounding; eager where none can be built, said once)",
+    )
+    p.add_argument(
+        "--async",
+        dest="asynchronous",
+        action="store_true",
+        help="duck/drum: replan asynchronously, as the demo does: each window after the first "
+        "arrives --delay-steps control steps after its request and takes over at that action, "
+        "the previous window's running meanwhile (default: synchronous, Table II's protocol)",
+    )
+    p.add_argument(
+        "--delay-steps",
+        type=int,
+        metavar="K",
+        help="with --async: the inference delay in control steps (default: measured before "
+        "the trials, ceil(median sampling time / control period))",
+    )
     p.add_argument("--device", default="cpu")
     p.add_argument(
         "--video",
@@ -97,6 +121,14 @@ def run(args: argparse.Namespace) -> int:
     if args.denoising_steps is not None and args.denoising_steps < 1:
         raise CliError("--denoising-steps should be at least 1.")
     info = task(args.task)
+    if args.delay_steps is not None and not args.asynchronous:
+        raise CliError("--delay-steps K goes with --async.")
+    if args.delay_steps is not None and args.delay_steps < 0:
+        raise CliError("--delay-steps should be 0 or more.")
+    if args.asynchronous and not info.simulated:
+        raise CliError(f"--async applies to duck and drum, not {args.task}.")
+    if args.asynchronous and args.video:
+        raise CliError("--video records synchronous episodes; drop --async or --video.")
     request = EvalRequest(
         trials=args.trials,
         seed=args.seed,
@@ -109,6 +141,8 @@ def run(args: argparse.Namespace) -> int:
         video_dir=args.video,
         count=_strike_count(args),
         held_out=args.held_out,
+        asynchronous=args.asynchronous,
+        delay_steps=args.delay_steps,
     )
     try:
         info.check_request(info, request)
@@ -120,8 +154,18 @@ def run(args: argparse.Namespace) -> int:
     if args.instruction is not None:
         _check_instruction(args.task, args.instruction)  # before loading anything heavy
     executor = load_executor(
-        args.task, args.method, device=args.device, checkpoint=args.checkpoint, seed=args.seed
+        args.task,
+        args.method,
+        device=args.device,
+        checkpoint=args.checkpoint,
+        seed=args.seed,
+        fast=args.fast,
     )
+    if args.delay_steps is not None and args.delay_steps >= executor.config.window:
+        raise CliError(
+            f"--delay-steps should be below the window ({executor.config.window} steps): a "
+            "window that arrives after its last action has nothing left to run."
+        )
     metrics = info.evaluate(info, executor, request)
     result = {
         "task": args.task,
@@ -129,6 +173,10 @@ def run(args: argparse.Namespace) -> int:
         "checkpoint": str(args.checkpoint or "assets"),
         "metrics": metrics,
     }
+    if args.fast:
+        from policy.fast import sampler_backend
+
+        result["sampler"] = sampler_backend(executor.sampler)
     if args.json:
         print(json.dumps(result))
     else:

@@ -8,6 +8,7 @@ the task's `app.catalogue.EvalProtocol`.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -45,6 +46,35 @@ def _se(x: np.ndarray) -> float:
     return float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
 
 
+def measure_delay_steps(executor, make_env, seed: int, request: EvalRequest) -> tuple[int, float]:
+    """(delay in control steps, median sampling ms): one window sampled for the first
+    trial's first observation once to warm up, then 5 times timed; the delay is the median
+    over the env's control period, rounded up. What this machine's load makes of a window is
+    then fixed for every trial (pass `delay_steps` to repeat a run exactly)."""
+    from app.observation import policy_obs
+
+    env = make_env()
+    try:
+        obs, _ = env.reset(seed=seed)
+        dt = float(env.unwrapped.control_dt)
+        lang = None
+        if executor.config.lang_dim is not None:
+            from policy.language import get_text_encoder
+
+            lang = get_text_encoder().encode([env.unwrapped.instruction])[0]
+        pobs = policy_obs(obs, lang)
+    finally:
+        env.close()
+    times = []
+    for k in range(6):
+        start = time.perf_counter()
+        executor.sample(pobs, 1, denoising_steps=request.denoising_steps)
+        if k:
+            times.append((time.perf_counter() - start) * 1000.0)
+    ms = float(np.median(times))
+    return int(math.ceil(ms / (1000.0 * dt) - 1e-9)), ms
+
+
 def evaluate_task(
     executor,
     task_name: str,
@@ -65,6 +95,12 @@ def evaluate_task(
     perturbations = protocol.perturbations(occlude=request.occlude, move_duck=request.move_duck)
     seeds = protocol.seeds(request.seed, request.trials)
     desc = f"eval {executor.method} on {task_name}"
+    delay = measured_ms = None
+    if request.asynchronous:
+        delay, measured_ms = request.delay_steps, None
+        if delay is None:
+            make = lambda: info.make_env(image_size=size, **options)  # noqa: E731
+            delay, measured_ms = measure_delay_steps(executor, make, seeds[0], request)
     if request.video_dir:
         from app.video import record_episodes
 
@@ -87,8 +123,16 @@ def evaluate_task(
             perturbations=perturbations,
             progress=request.progress,
             desc=desc,
+            asynchronous=request.asynchronous,
+            delay_steps=delay,
         )
     metrics = summarize(results)
+    if request.asynchronous:
+        # execution gaps are then the executed transitions (prev[h + d - 1] to new[d])
+        metrics["replanning"] = "asynchronous"
+        metrics["delay_steps"] = int(delay)
+        metrics["delay_measured_ms"] = None if measured_ms is None else round(measured_ms, 1)
+        metrics["late_windows"] = int(sum(r.late_windows for r in results))
     metrics["occluded_from_step"] = protocol.occlude_from_step if request.occlude else None
     metrics["duck_moved_at_step"] = protocol.move_duck_at_step if request.move_duck else None
     if request.count is not None:

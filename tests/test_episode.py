@@ -439,3 +439,72 @@ def test_eval_flags_reach_the_evaluation(monkeypatch, capsys):
     assert main(["eval", "--task", "drum", "--method", "diff_control", "--move-duck"]) == 2
     assert main([*argv, "--steps", "4"]) == 2
     assert "--denoising-steps" in capsys.readouterr().err
+
+
+def test_eval_fast_and_async_flags(monkeypatch, capsys):
+    import app.checkpoints
+    import app.rollout
+    from app.cli import main
+
+    loads, seen = [], []
+
+    class Loaded:
+        config = arm_policy().config
+        sampler = object()
+
+    def fake_load(*args, **kwargs):
+        loads.append(kwargs)
+        return Loaded()
+
+    monkeypatch.setattr(app.checkpoints, "load_executor", fake_load)
+    monkeypatch.setattr(
+        app.rollout, "evaluate_task", lambda ex, task, request: seen.append(request) or {}
+    )
+    argv = ["eval", "--task", "drum", "--method", "diff_control", "--json"]
+    assert main(argv) == 0  # the default: synchronous, eager (Table II's protocol)
+    assert not loads[0]["fast"] and not seen[0].asynchronous and seen[0].delay_steps is None
+    assert main([*argv, "--fast", "--async", "--delay-steps", "3"]) == 0
+    assert loads[1]["fast"] and seen[1].asynchronous and seen[1].delay_steps == 3
+    assert '"sampler": "eager"' in capsys.readouterr().out.splitlines()[-1]
+    for bad, says in (
+        (["--delay-steps", "3"], "goes with --async"),
+        (["--async", "--delay-steps", "-1"], "0 or more"),
+        (["--async", "--delay-steps", "16"], "below the window (16 steps)"),
+        (["--async", "--video", "out"], "--video records synchronous"),
+    ):
+        assert main([*argv, *bad]) == 2
+        assert says in capsys.readouterr().err
+    assert main(["eval", "--task", "cosine", "--method", "diff_control", "--async"]) == 2
+    assert "not cosine" in capsys.readouterr().err
+
+
+def test_an_asynchronous_evaluation_reports_its_delay_and_late_windows():
+    """Through `evaluate_task` on the duck, the delay given, then measured."""
+    import math
+
+    from app.rollout import evaluate_task
+
+    given = evaluate_task(
+        WindowExecutor(arm_policy("diff_control", image_size=32), seed=0),
+        "duck",
+        EvalRequest(trials=1, progress=False, asynchronous=True, delay_steps=3),
+        image_size=32,
+    )
+    assert given["replanning"] == "asynchronous" and given["delay_steps"] == 3
+    assert given["delay_measured_ms"] is None and given["late_windows"] == 0
+    assert given["trials"] == 1 and len(given["seeds"]) == 1
+    late = evaluate_task(
+        WindowExecutor(arm_policy("diff_control", image_size=32), seed=0),
+        "duck",
+        EvalRequest(trials=1, progress=False, asynchronous=True, delay_steps=12),
+        image_size=32,
+    )
+    assert late["late_windows"] > 0  # 12 > W - h = 8 steps: every window after the first
+    measured = evaluate_task(
+        WindowExecutor(arm_policy("diff_control", image_size=32), seed=0),
+        "duck",
+        EvalRequest(trials=1, progress=False, asynchronous=True),
+        image_size=32,
+    )
+    ms = measured["delay_measured_ms"]
+    assert ms > 0 and measured["delay_steps"] == math.ceil(ms / 100.0 - 1e-6)
