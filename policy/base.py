@@ -68,6 +68,12 @@ class Policy(nn.Module, ABC):
         fast path of `policy.fast`), or None for the default: `make_fast(self)`."""
         return None
 
+    def shared_copy(self) -> Policy:
+        """A policy for a second caller: the same weights, none of this one's per-call state.
+        Default: itself (a method whose `sample` keeps state, like BID's `last_decision`,
+        returns a new object around the same networks)."""
+        return self
+
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config

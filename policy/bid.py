@@ -243,6 +243,10 @@ class BidPolicy(Policy):
         strong, weak = (None if p is None else make_fast(p) for p in (self.strong, self.weak))
         return BidPolicy(self.strong, self.weak, self.options, samplers=(strong, weak))
 
+    def shared_copy(self) -> BidPolicy:
+        """BID around the same policies and samplers, with a `last_decision` of its own."""
+        return BidPolicy(self.strong, self.weak, self.options, samplers=self._samplers)
+
     @property
     def backend(self) -> str:
         """What draws the candidates: "eager", or the fast samplers' backend."""

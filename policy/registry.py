@@ -8,7 +8,7 @@ Adding a method: its file in `policy/` (a `Policy` subclass with an `options_cla
 dataclass), one `MethodSpec` row below, its name in `policy.config.METHODS`, and its label
 in `app/catalogue.py`. A method that does not store, load, train or sample fast like the
 others overrides the hooks of `policy.base.Policy` in its own file (`checkpoint_method`,
-`load`, `not_trainable`, `checkpoint_identity`, `fast_sampler`; BID does); the app reads
+`load`, `not_trainable`, `checkpoint_identity`, `fast_sampler`, `shared_copy`; BID does); the app reads
 them through `MethodSpec` and never names a method.
 """
 

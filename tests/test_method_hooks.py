@@ -228,6 +228,19 @@ def test_bid_declares_what_the_app_used_to_special_case():
         assert other.checkpoint_method == name and other.trainable
 
 
+def test_a_second_caller_gets_bids_networks_without_its_last_decision():
+    from policy.bid import BidOptions, BidPolicy
+    from tests.policy_helpers import tiny_policy
+
+    bid = BidPolicy(tiny_policy(seed=1), tiny_policy(seed=2), BidOptions(candidates=4, keep=2))
+    twin = bid.shared_copy()
+    assert twin is not bid and twin.strong is bid.strong and twin.weak is bid.weak
+    twin.sample({"state": torch.zeros(1, 1)}, generator=torch.Generator().manual_seed(0))
+    assert twin.last_decision is not None and bid.last_decision is None
+    plain = tiny_policy(seed=3)
+    assert plain.shared_copy() is plain  # the default: no per-call state
+
+
 #: The eval-side modules: none may name a method whose class overrides a hook.
 EVAL_SIDE = [
     "app/checkpoints.py",
@@ -240,7 +253,14 @@ EVAL_SIDE = [
     "policy/fast.py",
     "policy/runner.py",
 ]
-HOOKS = ("checkpoint_method", "not_trainable", "load", "checkpoint_identity", "fast_sampler")
+HOOKS = (
+    "checkpoint_method",
+    "not_trainable",
+    "load",
+    "checkpoint_identity",
+    "fast_sampler",
+    "shared_copy",
+)
 
 
 def _with_hooks() -> list[str]:
