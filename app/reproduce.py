@@ -107,9 +107,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="drum rollouts per method and count N = 1..5 with the held-out phrasings "
         "(default 25; --quick: 2)",
     )
-    p.add_argument(
-        "--no-counts", action="store_true", help="skip the drum's counting experiment"
-    )
+    p.add_argument("--no-counts", action="store_true", help="skip the drum's counting experiment")
     p.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD")
     p.add_argument("--tasks", nargs="+", default=list(TASKS), metavar="TASK")
     p.add_argument("--seed", type=int, default=0, help="first evaluation seed offset (default 0)")

@@ -51,7 +51,9 @@ def make(task: str, image_size: int = 96, **options: Any) -> gymnasium.Env:
     """
     if task not in ENV_IDS:
         raise SceneError(f"Unknown task {task!r}; expected one of {', '.join(TASKS)}.")
-    allowed = {"camera", "render_mode"} | ({"target_hits", "phrasings"} if task == "drum" else set())
+    allowed = {"camera", "render_mode"} | (
+        {"target_hits", "phrasings"} if task == "drum" else set()
+    )
     unknown = set(options) - allowed
     if unknown:
         raise SceneError(
