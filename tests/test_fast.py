@@ -200,6 +200,19 @@ def test_executor_fast_and_asynchronous_give_the_eager_episode(shipped, monkeypa
     async_ex.close()
 
 
+def test_the_demos_overlay_executors_share_the_running_executors_fast_path(shipped, cache):
+    """The demo's overlay sampler (extra samples, Compare) samples through the fast path that
+    the running executor built, with a state of its own; an eager executor's stays eager."""
+    from app.web.session import _overlay_executor
+
+    policy = shipped["diff_control"]
+    quick = WindowExecutor(policy, seed=3, sampler=fast.make_fast(policy, cache_dir=cache))
+    overlay = _overlay_executor(quick)
+    assert overlay is not quick and overlay.policy is policy and overlay.sampler is quick.sampler
+    eager = WindowExecutor(policy, seed=3)
+    assert _overlay_executor(eager).sampler is policy
+
+
 def test_inference_threads_come_from_the_argument_or_the_environment(monkeypatch):
     before = torch.get_num_threads()
     try:
