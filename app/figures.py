@@ -30,9 +30,13 @@ from app import catalogue  # noqa: E402
 
 OURS_COLOUR = "#4c72b0"
 PAPER_COLOUR = "#999999"
-#: The strokes of a picking method's decision: (line width, alpha) of the candidates it set
-#: aside, of the ones it kept and of the one it executed.
-DECISION_STROKES = {"candidates": (0.7, 0.3), "kept": (1.6, 0.85), "executed": (3.0, 1.0)}
+#: The strokes of a picking method's decision: (line width, alpha, colour) of the candidates
+#: it set aside, of the ones it kept and of the one it executed (None: the method's colour).
+DECISION_STROKES = {
+    "candidates": (0.7, 0.55, "#a0a0a0"),
+    "kept": (1.4, 0.9, OURS_COLOUR),
+    "executed": (2.8, 1.0, None),
+}
 
 
 def _label(name: str) -> str:
@@ -89,9 +93,10 @@ def execution_gap_figure(
     return _save(fig, path)
 
 
-def decision_panel(ax, data: Mapping) -> dict[str, int]:
+def decision_panel(ax, data: Mapping, colour: str = "#c800a0") -> dict[str, int]:
     """Draw one decision of a picking method (BID) on `ax`: the candidates it set aside thin
-    and faint, the other kept ones medium, the executed one thick (`DECISION_STROKES`).
+    and faint, the other kept ones medium, the executed one thick in `colour`
+    (`DECISION_STROKES`).
 
     `data`: a moment's "decision" ({"candidates_z_cm": (N, W) ranked, executed first, "kept":
     K, and the strike shares over all decisions}). Returns the lines drawn per stroke."""
@@ -105,9 +110,9 @@ def decision_panel(ax, data: Mapping) -> dict[str, int]:
         ("executed", ranked[:1], "executed"),
     )
     for stroke, windows, label in groups:
-        lw, alpha = DECISION_STROKES[stroke]
+        lw, alpha, stroke_colour = DECISION_STROKES[stroke]
         for k, z in enumerate(windows):
-            ax.plot(steps, z, color=OURS_COLOUR, lw=lw, alpha=alpha,
+            ax.plot(steps, z, color=stroke_colour or colour, lw=lw, alpha=alpha,
                     label=label if k == 0 else None)  # fmt: skip
             drawn[stroke] += 1
     return drawn
@@ -149,7 +154,7 @@ def sampling_figure(
             steps = np.arange(samples.shape[1])
             if one_decision:
                 d = data["decision"]
-                decision_panel(ax, d)
+                decision_panel(ax, d, catalogue.method(method).hex_colour)
                 text = (
                     f"strike, over {d['decisions']} decisions:\n"
                     f"{round(100 * d['candidate_strike_fraction'])}% of candidates, "
@@ -169,7 +174,7 @@ def sampling_figure(
                 ax.set_title(f"{_label(method)}: one decision\n"
                              f"({d['candidates']} candidates, {d['kept']} kept)",
                              fontsize=9.5)  # fmt: skip
-                ax.legend(fontsize=6.5, frameon=False, loc="upper right")
+                ax.legend(fontsize=7, frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
             elif r == 0:
                 title = _label(method)
                 if "decision" in data:

@@ -300,7 +300,7 @@ def test_drum_sampling_records_bids_decisions_and_the_figure_draws_one(monkeypat
     drawn = figures.decision_panel(ax, sampling["before"]["decision"])
     assert drawn == {"candidates": 4, "kept": 1, "executed": 1}
     widths = sorted({line.get_linewidth() for line in ax.get_lines()})
-    assert widths == sorted(w for w, _ in figures.DECISION_STROKES.values())
+    assert widths == sorted(w for w, _, _ in figures.DECISION_STROKES.values())
     plt.close(fig)
 
     # Beside BID's own column (its executed windows), a column of one decision.
