@@ -109,24 +109,20 @@ def render_table(results: Mapping, labels: Mapping[str, str]) -> str:
         cells += [_pct(c["trained"].get(n)) for n in COUNTS] + [f"**{_pct(c['mean_trained'])}**"]
         cells += [_pct(c["held_out"].get(n)) for n in COUNTS] + [_pct(c["mean_held_out"])]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "What happened (trained phrasings; held-out in brackets): success / N hits but not "
-        "rested before the time limit / an extra hit / stopped early (of which no hit at all).",
-        "",
-        "| Method | " + " | ".join(f"N = {n}" for n in COUNTS) + " |",
-        "|---|" + "---|" * len(COUNTS),
-    ]
-    for m in methods:
-        cells = [labels[m]]
-        for n in COUNTS:
-            o = counts[m]["outcomes"]["trained"].get(n)
-            h = counts[m]["outcomes"]["held_out"].get(n)
-            cell = _outcome_cell(o)
-            if h is not None:
-                cell += f" ({_outcome_cell(h)})"
-            cells.append(cell)
-        lines.append("| " + " | ".join(cells) + " |")
+    for kind, title in (("trained", "training phrasings"), ("held_out", "held-out phrasings")):
+        lines += [
+            "",
+            f"What happened, {title} (ok: exactly N hits and rested; not rested: N hits, no "
+            "rest before the time limit; extra: hit N + 1; early: fewer than N hits, of which "
+            "none at all):",
+            "",
+            "| Method | " + " | ".join(f"N = {n}" for n in COUNTS) + " |",
+            "|---|" + "---|" * len(COUNTS),
+        ]
+        for m in methods:
+            cells = [labels[m]]
+            cells += [_outcome_cell(counts[m]["outcomes"][kind].get(n)) for n in COUNTS]
+            lines.append("| " + " | ".join(cells) + " |")
     s = results["settings"]
     lines += [
         "",
@@ -139,12 +135,18 @@ def render_table(results: Mapping, labels: Mapping[str, str]) -> str:
 
 
 def _outcome_cell(o: Mapping[str, int] | None) -> str:
+    """"20 ok, 3 early (1 no hit), 2 extra": the non-zero outcomes of one evaluation."""
     if o is None:
         return "—"
-    return (
-        f"{o['success']} / {o['not_rested']} / {o['extra_hit']} / "
-        f"{o['stopped_early']} ({o['no_hit']})"
-    )
+    parts = [
+        f"{o[key]} {word}"
+        for key, word in (("success", "ok"), ("not_rested", "not rested"), ("extra_hit", "extra"))
+        if o[key]
+    ]
+    if o["stopped_early"]:
+        none = f" ({o['no_hit']} no hit)" if o["no_hit"] else ""
+        parts.append(f"{o['stopped_early']} early{none}")
+    return ", ".join(parts)
 
 
 def figure_data(results: Mapping) -> dict[str, dict[str, dict[int, float]]]:

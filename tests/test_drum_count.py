@@ -456,4 +456,5 @@ def test_the_count_summary_reads_table_iis_drum_column_for_three_and_averages_fi
                                              "count_trials": 4, "held_out_trials": 4}}  # fmt: skip
     table = render_table(results, {"diff_control": "Diff-Control", "image_bc": "Image-BC"})
     assert "Image-BC" not in table and "| Diff-Control | 100% | 100% | 50% |" in table
-    assert "2 / 0 / 1 / 1 (1)" in table  # the N = 3 outcomes of Table II's column
+    # the N = 3 outcomes of Table II's column: 3, 3 (rested), 4, 2 hits
+    assert "| 2 ok, 1 extra, 1 early |" in table.split("held-out phrasings (ok")[0]
