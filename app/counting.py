@@ -135,7 +135,7 @@ def render_table(results: Mapping, labels: Mapping[str, str]) -> str:
 
 
 def _outcome_cell(o: Mapping[str, int] | None) -> str:
-    """"20 ok, 3 early (1 no hit), 2 extra": the non-zero outcomes of one evaluation."""
+    """The non-zero outcomes of one evaluation, as "20 ok, 3 early (1 no hit), 2 extra"."""
     if o is None:
         return "—"
     parts = [
