@@ -477,7 +477,7 @@ def test_policy_run_draws_samples_compare_and_previous_window(duck):
     assert sets.get("samples_chosen") == 15 and sets.get("previous") == 15
     assert sets.get("samples_ends") == 4 and sets.get("compare_ends") == 4  # end dots
     assert "orange: Diffusion Policy" in panel.legend.content
-    assert "pink: the previous window" in panel.legend.content
+    assert "brown: the previous window" in panel.legend.content
     # The live plot holds both methods' windows of that replan: the duck's distance over the
     # window's steps, one series per sample (plus the x axis).
     assert panel.plot.shown == ("duck", (("diff_control", 4), ("diffusion_policy", 4)))
@@ -540,6 +540,7 @@ def test_bid_run_draws_candidates_kept_and_executed_in_their_own_strokes(duck):
     assert sets.get("samples") == k * 15 and strokes["samples"] == (bid, SAMPLE_PX)
     assert sets.get("samples_chosen") == 15 and strokes["samples_chosen"] == (bid, CHOSEN_PX)
     assert sets.get("samples_ends") == k  # end dots on the kept ones only
+    assert strokes["previous"][0] not in (bid, faint(bid))  # BID's condition, told apart
     assert sets.get("compare") == 4 * 15 and "compare_candidates" not in sets
     legend = panel.legend.content
     assert "magenta, thickest: the window BID executed" in legend

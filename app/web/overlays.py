@@ -30,7 +30,8 @@ METHOD_COLORS: dict[str, tuple[tuple[int, int, int], str]] = {
     for name in (*catalogue.method_names(), "expert")
 }
 EXECUTED_COLOR = ((20, 20, 20), "black")
-PREVIOUS_COLOR = ((220, 0, 120), "pink")
+#: Not pink: BID (magenta) would be told apart from its own condition only by width.
+PREVIOUS_COLOR = ((150, 90, 20), "brown")
 #: Widths in screen pixels.
 SAMPLE_PX = 4.0
 CHOSEN_PX = 7.0
