@@ -17,7 +17,7 @@ The scoop is read from geometry only, the same way for the expert, a policy and 
   it; the average of the two sides 1-4 cm from it, i.e. onto the duck), the angle of the bowl
   round the duck and whether the bowl's leading axis points at the duck (yaw alignment).
 - **under**: the closest the bowl's centre comes to the duck's while sunk (the expert ends its
-  slide within 1.2 cm).
+  slide within 1.2 cm; UNDER_CM counts as under).
 
 `rollout` runs episodes through `app.episode.Episode` (the evaluation's loop, `--occlude` is
 its protocol: blocked from control step 20) and prints one line per episode and a summary;
@@ -47,6 +47,9 @@ MIDDLE_RAD = 0.5
 SUNK_M = 0.03
 #: ... and it counts as out again once above the surface by this much (hysteresis).
 OUT_M = 0.0
+#: bowl centre within this of the duck's while sunk (cm) counts as under it (success needs
+#: the duck within the bowl radius, 6.5 cm).
+UNDER_CM = 5.0
 METHODS = ("expert", "image_bc", "modattn", "bcz_lstm", "diffusion_policy", "diff_control", "bid")
 
 
@@ -69,7 +72,7 @@ def relative_yaw(yaw, duck_xy) -> np.ndarray:
 
 
 def side_of(rel_yaw: float, middle: float = MIDDLE_RAD) -> str:
-    """"right", "left" or "middle" for a relative yaw (rad)."""
+    """ "right", "left" or "middle" for a relative yaw (rad)."""
     if rel_yaw > middle:
         return "right"
     if rel_yaw < -middle:
@@ -109,7 +112,7 @@ def sink_geometry(bowl_xy, yaw: float, duck_xy) -> dict:
 def side_flips(sides: list[str]) -> int:
     """How often consecutive non-middle sides differ (a policy changing its mind)."""
     clear = [s for s in sides if s != "middle"]
-    return sum(a != b for a, b in zip(clear, clear[1:]))
+    return sum(a != b for a, b in zip(clear, clear[1:], strict=False))
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -126,10 +129,36 @@ def parse_seeds(text: str) -> list[int]:
             else:
                 seeds.append(int(part))
     except ValueError:
-        raise DiagnoseError(f'Seeds should look like "10000-10004" or "0,3,5"; got {text!r}.') from None
+        raise DiagnoseError(
+            f'Seeds should look like "10000-10004" or "0,3,5"; got {text!r}.'
+        ) from None
     if not seeds or min(seeds) < 0:
         raise DiagnoseError(f"Seeds should be non-negative integers; got {text!r}.")
     return seeds
+
+
+def replan_motion(log: dict, surface: float) -> tuple[list[float], list[float]]:
+    """While the bowl is sunk: at each replan the jump from the last executed action to the
+    new window's first, and over each window its advance (first to last executed action),
+    both projected on the direction bowl -> duck (cm; > 0 towards the duck). A continuous
+    slide has jumps of one step's motion (about +1 cm) and advances of about +7 cm."""
+    acts = np.asarray(log.get("action", []), dtype=float)
+    replan = list(log.get("replan", []))
+    duck = np.asarray(log["duck"])
+    jumps, advances = [], []
+    starts = [i for i, r in enumerate(replan) if r]
+    for k, i in enumerate(starts):
+        if i == 0 or acts[i, 2] - surface > -SUNK_M or acts[i - 1, 2] - surface > -SUNK_M:
+            continue
+        d = duck[i, :2] - acts[i - 1, :2]
+        n = np.linalg.norm(d)
+        if n < 1e-6:
+            continue
+        u = d / n
+        jumps.append(float((acts[i, :2] - acts[i - 1, :2]) @ u * 100.0))
+        end = (starts[k + 1] if k + 1 < len(starts) else len(acts)) - 1
+        advances.append(float((acts[end, :2] - acts[i, :2]) @ u * 100.0))
+    return jumps, advances
 
 
 def summarize_episode(log: dict, surface: float) -> dict:
@@ -143,7 +172,10 @@ def summarize_episode(log: dict, surface: float) -> dict:
     sunk = floor < -SUNK_M
     gaps = np.linalg.norm(tcp[:, :2] - duck[:, :2], axis=1) * 100.0
     sides = [side_of(r) for r in log.get("window_rel_yaw", [])]
+    jumps, advances = replan_motion(log, surface)
     return {
+        "replan_jump_toward_duck_cm": float(np.mean(jumps)) if jumps else None,
+        "window_advance_toward_duck_cm": float(np.mean(advances)) if advances else None,
         "seed": log["seed"],
         "success": bool(log["success"]),
         "steps": int(len(tcp) - 1),
@@ -168,7 +200,9 @@ def _driver(method: str, checkpoint: str | None, denoising_steps: int | None):
 
     if method == "expert":
         if checkpoint or denoising_steps:
-            raise DiagnoseError("--checkpoint and --denoising-steps apply to policies, not the expert.")
+            raise DiagnoseError(
+                "--checkpoint and --denoising-steps apply to policies, not the expert."
+            )
         return ExpertDriver(), None
     from app.checkpoints import load_executor
     from policy.errors import CheckpointError
@@ -204,7 +238,9 @@ def trace_rows(log: dict, surface: float, every: int = 4) -> list[dict]:
     return out
 
 
-def rollout(method, seeds, occlude=False, checkpoint=None, denoising_steps=None, trace=0) -> list[dict]:
+def rollout(
+    method, seeds, occlude=False, checkpoint=None, denoising_steps=None, trace=0
+) -> list[dict]:
     """Run one episode per seed and return each episode's `summarize_episode` (with
     `trace_rows` every `trace` steps if trace > 0)."""
     from app.catalogue import EvalProtocol, task
@@ -217,13 +253,25 @@ def rollout(method, seeds, occlude=False, checkpoint=None, denoising_steps=None,
     try:
         surface = float(env.unwrapped.surface_z)
         for seed in seeds:
-            log = {"seed": seed, "tcp": [], "yaw": [], "duck": [], "duck_height": [], "window_rel_yaw": []}
+            log = {
+                "seed": seed,
+                "tcp": [],
+                "yaw": [],
+                "duck": [],
+                "duck_height": [],
+                "window_rel_yaw": [],
+                "action": [],
+                "replan": [],
+            }
 
             def observe(event, log=log):
                 log["tcp"].append(np.asarray(event.info["ee_pos"], dtype=float))
                 log["yaw"].append(float(event.obs["ee_pose"][5]))
                 log["duck"].append(np.asarray(event.info["duck_pos"], dtype=float))
                 log["duck_height"].append(float(event.info["duck_height"]))
+                if event.action is not None:
+                    log["action"].append(np.asarray(event.action[:3], dtype=float))
+                    log["replan"].append(bool(event.replanned))
                 if event.replanned and event.plan.window is not None:
                     w = np.asarray(event.plan.window)
                     rel = relative_yaw(np.mean(w[:, 5]), log["duck"][-2][:2])
@@ -266,7 +314,7 @@ def samples(method, seeds, n=16, at_step=0, checkpoint=None, denoising_steps=Non
             captured = {}
             actions = []
 
-            def observe(event):
+            def observe(event, actions=actions, captured=captured):
                 if event.action is not None:
                     actions.append(np.asarray(event.action, dtype=np.float32))
                 if event.step == at_step:
@@ -295,8 +343,11 @@ def samples(method, seeds, n=16, at_step=0, checkpoint=None, denoising_steps=Non
             sides = [side_of(r) for r in rel]
             ends = [float(np.linalg.norm(w[-1, :2] - duck) * 100.0) for w in windows]
             # How far each window is from the expert's own next window (cm, mean over steps).
-            errs = [float(np.linalg.norm(w[:, :3] - ahead[:, :3], axis=1).mean() * 100.0) for w in windows]
-            same = [e for e, sd in zip(errs, sides) if sd == expert.expert.strategy]
+            errs = [
+                float(np.linalg.norm(w[:, :3] - ahead[:, :3], axis=1).mean() * 100.0)
+                for w in windows
+            ]
+            same = [e for e, sd in zip(errs, sides, strict=False) if sd == expert.expert.strategy]
             rows.append(
                 {
                     "seed": seed,
@@ -306,7 +357,9 @@ def samples(method, seeds, n=16, at_step=0, checkpoint=None, denoising_steps=Non
                     "middle": sides.count("middle"),
                     "rel_yaw_deg": [round(math.degrees(r)) for r in rel],
                     "end_to_duck_cm": [round(e, 1) for e in ends],
-                    "expert_end_to_duck_cm": round(float(np.linalg.norm(ahead[-1, :2] - duck) * 100.0), 1),
+                    "expert_end_to_duck_cm": round(
+                        float(np.linalg.norm(ahead[-1, :2] - duck) * 100.0), 1
+                    ),
                     "error_cm": [round(e, 1) for e in errs],
                     "error_same_side_cm": round(float(np.mean(same)), 1) if same else None,
                     "error_best_cm": round(min(errs), 1),
@@ -336,11 +389,14 @@ def fit(method, data, episodes, n=4, every=8, checkpoint=None, denoising_steps=N
         action = np.asarray(g["data/action"][:], dtype=np.float32)
         ends = np.asarray(g["meta/episode_ends"][:], dtype=np.int64)
         ee = np.asarray(g["data/ee_pose"][:], dtype=np.float32)
+        duck = np.asarray(g["data/target_pos"][:], dtype=np.float32)
         instr = [str(x) for x in g["meta/instruction"][:]]
         occluded = np.asarray(g["data/occluded"][:], bool) if "occluded" in g["data"] else None
         image = g["data/image"]
     except Exception as exc:
-        raise DiagnoseError(f"{data} is not a duck dataset ({type(exc).__name__}: {exc}).") from None
+        raise DiagnoseError(
+            f"{data} is not a duck dataset ({type(exc).__name__}: {exc})."
+        ) from None
     if occluded is None:
         occluded = np.zeros(len(action), bool)
     if max(episodes) >= len(ends):
@@ -358,8 +414,15 @@ def fit(method, data, episodes, n=4, every=8, checkpoint=None, denoising_steps=N
             obs = {"image": np.asarray(image[s + t]), "state": ee[s + t], "lang": lang}
             executor.reset(seed=1000 * e + t)
             windows = executor.sample(obs, n, prev_window=prev)
-            pos = np.linalg.norm(windows[:, :, :3] - ahead[None, :, :3], axis=2).mean(axis=1) * 100.0
+            pos = (
+                np.linalg.norm(windows[:, :, :3] - ahead[None, :, :3], axis=2).mean(axis=1) * 100.0
+            )
             yaw = np.degrees(np.abs(wrap(windows[:, :, 5] - ahead[None, :, 5]))).mean(axis=1)
+            # Advance towards the duck over the h executed actions, recorded and sampled (cm).
+            d = duck[s + t, :2] - ahead[0, :2]
+            u = d / max(float(np.linalg.norm(d)), 1e-6)
+            rec_adv = float((ahead[h - 1, :2] - ahead[0, :2]) @ u * 100.0)
+            pol_adv = float(np.mean((windows[:, h - 1, :2] - windows[:, 0, :2]) @ u) * 100.0)
             moved = np.linalg.norm(np.diff(ahead[:, :3], axis=0), axis=1)
             rest = np.flatnonzero(moved >= 1e-6)
             # a pause: a still step followed later in the window by motion (not the final hold)
@@ -371,6 +434,8 @@ def fit(method, data, episodes, n=4, every=8, checkpoint=None, denoising_steps=N
                     "pause": paused,
                     "wet": bool(acts[t, 2] < WATER_SURFACE),
                     "blocked": bool(occluded[s + t]),
+                    "advance_recorded_cm": rec_adv,
+                    "advance_sampled_cm": pol_adv,
                     "pos_best_cm": float(pos.min()),
                     "pos_mean_cm": float(pos.mean()),
                     "yaw_mean_deg": float(yaw.mean()),
@@ -386,21 +451,146 @@ def fit(method, data, episodes, n=4, every=8, checkpoint=None, denoising_steps=N
             "pos_best_cm": round(float(np.mean([r["pos_best_cm"] for r in sel])), 2),
             "pos_mean_cm": round(float(np.mean([r["pos_mean_cm"] for r in sel])), 2),
             "yaw_mean_deg": round(float(np.mean([r["yaw_mean_deg"] for r in sel])), 1),
+            "advance_recorded_cm": round(
+                float(np.mean([r["advance_recorded_cm"] for r in sel])), 2
+            ),
+            "advance_sampled_cm": round(float(np.mean([r["advance_sampled_cm"] for r in sel])), 2),
         }
 
     return {
         "all": agg(lambda r: True),
         "step 0": agg(lambda r: r["step"] == 0),
-        "clear, bowl above water": agg(lambda r: not r["blocked"] and not r["wet"] and r["step"] > 0),
+        "clear, bowl above water": agg(
+            lambda r: not r["blocked"] and not r["wet"] and r["step"] > 0
+        ),
         "clear, bowl in water": agg(lambda r: not r["blocked"] and r["wet"]),
         "blocked": agg(lambda r: r["blocked"]),
-        "clear, a pause in the window": agg(lambda r: not r["blocked"] and r["pause"] and r["step"] > 0),
-        "clear, no pause in the window": agg(lambda r: not r["blocked"] and not r["pause"] and r["step"] > 0),
+        "clear, a pause in the window": agg(
+            lambda r: not r["blocked"] and r["pause"] and r["step"] > 0
+        ),
+        "clear, no pause in the window": agg(
+            lambda r: not r["blocked"] and not r["pause"] and r["step"] > 0
+        ),
         "rows": rows,
     }
 
 
-# ---- the dataset ------------------------------------------------------------------------------
+#: duck moves of the `follow` test (m): 8 cm along x and y, both ways.
+FOLLOW_MOVES = ((0.08, 0.0), (-0.08, 0.0), (0.0, 0.08), (0.0, -0.08))
+
+
+def follow_gain(before: np.ndarray, after: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """How much of the duck's horizontal `shift` (2,) windows follow: for each pair of
+    windows (N, W, A) before/after, the shift of the window's last xy projected on the
+    duck's, over |shift|^2 (1: the window moves with the duck; 0: it ignores it)."""
+    d = np.asarray(after)[:, -1, :2] - np.asarray(before)[:, -1, :2]
+    shift = np.asarray(shift, dtype=float)
+    return d @ shift / float(shift @ shift)
+
+
+def follow(method, seeds, n=8, checkpoint=None, denoising_steps=None) -> dict:
+    """Does the first window follow the duck? For each seed, at the reset, N windows are
+    sampled, the duck is moved 8 cm (four ways, `FOLLOW_MOVES`) and N windows are sampled
+    again with the same noise (the generator re-seeded), so only the image differs. The
+    expert's reference: its own first W actions after the same move (a fresh reset)."""
+    from app.catalogue import task
+    from app.episode import Episode, ExpertDriver, PolicyDriver
+    from app.observation import policy_obs
+    from policy.language import get_text_encoder
+
+    _, executor = _driver(method, checkpoint, denoising_steps)
+    W = executor.config.window
+    env = task("duck").make_env()
+    encoder = get_text_encoder()
+    policy_gain, expert_gain = [], []
+
+    def expert_window(seed, move):
+        acts = []
+        driver = ExpertDriver()
+        ep = Episode(env, driver, seed)
+        if move is not None:
+            ep.move_duck(move)
+        while not ep.done and len(acts) < W:
+            acts.append(ep.step().action)
+        return np.stack(acts)[None]
+
+    try:
+        for seed in seeds:
+            ep = Episode(env, PolicyDriver(executor), seed, encoder=encoder)
+            base = env.unwrapped.duck_pos.copy()
+            executor.reset(seed=seed)
+            before = executor.sample(policy_obs(ep.obs, ep.lang), n)
+            ref_before = expert_window(seed, base)
+            for dx, dy in FOLLOW_MOVES:
+                Episode(env, ExpertDriver(), seed)  # the same reset
+                placed, _ = env.unwrapped.move_duck(base + np.array([dx, dy, 0.0]))
+                shift = (np.asarray(placed) - base)[:2]
+                if np.linalg.norm(shift) < 0.04:
+                    continue  # clamped against a wall: too small a move to read
+                executor.reset(seed=seed)
+                after = executor.sample(policy_obs(env.unwrapped.observe(), ep.lang), n)
+                policy_gain.extend(follow_gain(before, after, shift).tolist())
+                expert_gain.extend(
+                    follow_gain(ref_before, expert_window(seed, placed), shift).tolist()
+                )
+    finally:
+        env.close()
+    return {
+        "moves": len(expert_gain),
+        "policy_gain_median": float(np.median(policy_gain)),
+        "policy_gain_mean": float(np.mean(policy_gain)),
+        "expert_gain_median": float(np.median(expert_gain)),
+        "expert_gain_mean": float(np.mean(expert_gain)),
+    }
+
+
+# ---- the dataset -------------------------------------------------------------------------
+
+
+def wet_ambiguity(action, duck, starts, ends, surface, h: int = 8, radius_cm: float = 1.5) -> dict:
+    """How ambiguous the sunk bowl's next h steps are in a dataset: for each frame with the
+    bowl sunk, its position relative to the duck in the scoop's frame (along the bowl's
+    leading axis, across it with the side folded over, depth), and its advance towards the
+    duck over the next h commanded actions (cm). Frames of *other* demonstrations within
+    `radius_cm` are its neighbours: the spread (std) of their advances is what a policy that
+    knows where the bowl is relative to the duck to that precision cannot resolve. Returns
+    the median spread, the share of sunk frames whose neighbours hold both a hold-still
+    (advance < 2 cm) and a slide (advance > 5 cm), and the mean advance."""
+    feats, adv, epi = [], [], []
+    for e, (s, end) in enumerate(zip(starts, ends, strict=False)):
+        a = action[s:end]
+        for t in range(len(a)):
+            if a[t, 2] - surface > -SUNK_M:
+                continue
+            d = duck[s + t, :2] - a[t, :2]
+            n = float(np.linalg.norm(d))
+            if n < 1e-6:
+                continue
+            u = np.array([math.cos(a[t, 5]), math.sin(a[t, 5])])
+            rel = a[t, :2] - duck[s + t, :2]
+            across = abs(rel[0] * -u[1] + rel[1] * u[0])
+            feats.append([rel @ u, across, a[t, 2] - surface])
+            nxt = a[min(t + h - 1, len(a) - 1), :2]
+            adv.append(float((nxt - a[t, :2]) @ (d / n)) * 100.0)
+            epi.append(e)
+    if len(feats) < 2:
+        return {"sunk_frames": len(feats)}
+    f = np.asarray(feats) * 100.0
+    adv, epi = np.asarray(adv), np.asarray(epi)
+    spreads, mixed = [], 0
+    for i in range(len(f)):
+        near = (np.linalg.norm(f - f[i], axis=1) < radius_cm) & (epi != epi[i])
+        if near.sum() < 3:
+            continue
+        spreads.append(float(adv[near].std()))
+        mixed += bool((adv[near] < 2.0).any() and (adv[near] > 5.0).any())
+    return {
+        "sunk_frames": int(len(f)),
+        "sunk_advance_cm_mean": float(adv.mean()),
+        "sunk_neighbour_spread_cm_median": float(np.median(spreads)) if spreads else None,
+        "sunk_frames_still_or_slide": float(mixed / len(spreads)) if spreads else None,
+        "sunk_frames_with_neighbours": len(spreads),
+    }
 
 
 def dataset_stats(path: str) -> dict:
@@ -418,17 +608,23 @@ def dataset_stats(path: str) -> dict:
         duck = np.asarray(g["data/target_pos"][:], dtype=float)
         ends = np.asarray(g["meta/episode_ends"][:], dtype=np.int64)
     except Exception as exc:
-        raise DiagnoseError(f"{path} is not a duck dataset ({type(exc).__name__}: {exc}).") from None
+        raise DiagnoseError(
+            f"{path} is not a duck dataset ({type(exc).__name__}: {exc})."
+        ) from None
     if g.attrs.get("task") != "duck":
         raise DiagnoseError(f"{path} holds the {g.attrs.get('task')!r} task, not the duck.")
-    occluded = np.asarray(g["data/occluded"][:], dtype=bool) if "occluded" in g["data"] else np.zeros(len(action), bool)
+    occluded = (
+        np.asarray(g["data/occluded"][:], dtype=bool)
+        if "occluded" in g["data"]
+        else np.zeros(len(action), bool)
+    )
     strategy = list(g["meta/strategy"][:]) if "strategy" in g["meta"] else []
     starts = np.r_[0, ends[:-1]]
     still = np.zeros(len(action), bool)
     first_sinks, n_sinks, sides = [], [], []
     window_with_pause = 0
     windows = 0
-    for s, e in zip(starts, ends):
+    for s, e in zip(starts, ends, strict=False):
         a = action[s:e]
         moved = np.linalg.norm(np.diff(a[:, :3], axis=0), axis=1)
         st = np.r_[False, moved < 1e-6]
@@ -445,12 +641,13 @@ def dataset_stats(path: str) -> dict:
     lengths = ends - starts
     # Still steps that are pauses (mid-episode), not the final hold after the lift.
     hold = np.zeros(len(action), bool)
-    for s, e in zip(starts, ends):
+    for s, e in zip(starts, ends, strict=False):
         t = e - 1
         while t > s and still[t]:
             hold[t] = True
             t -= 1
     pauses = still & ~hold
+    amb = wet_ambiguity(action, duck, starts, ends, WATER_SURFACE)
     dist = np.array([f["dist_cm"] for f in first_sinks])
     align = np.array([abs(f["align_deg"]) for f in first_sinks])
     return {
@@ -468,6 +665,7 @@ def dataset_stats(path: str) -> dict:
         "episodes_with_a_correction": int(sum(n > 1 for n in n_sinks)),
         "first_sink_dist_cm": [float(dist.mean()), float(dist.min()), float(dist.max())],
         "first_sink_align_deg_max": float(align.max()),
+        **amb,
         "blocked_frames": int(occluded.sum()),
         "blocked_fraction": float(occluded.mean()),
     }
@@ -488,13 +686,21 @@ def _fmt_rollout(rows: list[dict]) -> str:
             else "   -     -      -     -"
         )
         closest = f"{r['closest_sunk_cm']:5.1f}" if r["closest_sunk_cm"] is not None else "    -"
-        sides = "".join({"left": "L", "right": "R", "middle": "m"}[s] for s in r["sides"]) or r["strategy"]
+        sides = (
+            "".join({"left": "L", "right": "R", "middle": "m"}[s] for s in r["sides"])
+            or r["strategy"]
+        )
         lines.append(
             f"{r['seed']:<6d} {'Y' if r['success'] else '.':>2} {r['steps']:5d} {r['sinks']:5d}   {sink}"
             f"            {closest}      {r['duck_lowest_cm']:6.1f} {r['side_flips']:5d} {r['middle_windows']:6d} {sides}"
         )
     lines.append(_summary_line(rows))
     return "\n".join(lines)
+
+
+def _mean_of(rows: list[dict], key: str) -> float | None:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.mean(vals)) if vals else None
 
 
 def summary(rows: list[dict]) -> dict:
@@ -504,11 +710,17 @@ def summary(rows: list[dict]) -> dict:
         "episodes": len(rows),
         "success": sum(r["success"] for r in rows),
         "sinks_mean": float(np.mean([r["sinks"] for r in rows])),
-        "first_sink_dist_cm_mean": float(np.mean([f["dist_cm"] for f in firsts])) if firsts else None,
+        "first_sink_dist_cm_mean": float(np.mean([f["dist_cm"] for f in firsts]))
+        if firsts
+        else None,
         "first_sink_onto_duck": sum(f["dist_cm"] < 8.0 for f in firsts),
-        "first_sink_abs_align_deg_mean": float(np.mean([abs(f["align_deg"]) for f in firsts])) if firsts else None,
+        "first_sink_abs_align_deg_mean": float(np.mean([abs(f["align_deg"]) for f in firsts]))
+        if firsts
+        else None,
         "closest_sunk_cm_mean": float(np.mean(closest)) if closest else None,
-        "reached_under": sum(c < 2.0 for c in closest),
+        "reached_under": sum(c < UNDER_CM for c in closest),
+        "replan_jump_toward_duck_cm": _mean_of(rows, "replan_jump_toward_duck_cm"),
+        "window_advance_toward_duck_cm": _mean_of(rows, "window_advance_toward_duck_cm"),
         "side_flips": sum(r["side_flips"] for r in rows),
         "middle_windows": sum(r["middle_windows"] for r in rows),
         "windows": sum(len(r["sides"]) for r in rows),
@@ -518,18 +730,28 @@ def summary(rows: list[dict]) -> dict:
 def _summary_line(rows: list[dict]) -> str:
     s = summary(rows)
     dist = "-" if s["first_sink_dist_cm_mean"] is None else f"{s['first_sink_dist_cm_mean']:.1f}"
-    align = "-" if s["first_sink_abs_align_deg_mean"] is None else f"{s['first_sink_abs_align_deg_mean']:.0f}"
+    align = (
+        "-"
+        if s["first_sink_abs_align_deg_mean"] is None
+        else f"{s['first_sink_abs_align_deg_mean']:.0f}"
+    )
     return (
         f"success {s['success']}/{s['episodes']}; sinks per episode {s['sinks_mean']:.1f}; first sink "
         f"{dist} cm from the duck on average ({s['first_sink_onto_duck']} within 8 cm), |align| {align} deg; "
-        f"bowl under the duck (<2 cm) in {s['reached_under']}; side flips {s['side_flips']}, "
-        f"middle windows {s['middle_windows']} of {s['windows']}"
+        f"bowl within {UNDER_CM:.0f} cm of the duck under water in {s['reached_under']}; side flips {s['side_flips']}, "
+        f"middle windows {s['middle_windows']} of {s['windows']}; sunk: replan jump towards the duck "
+        f"{_f(s['replan_jump_toward_duck_cm'])} cm, advance per window {_f(s['window_advance_toward_duck_cm'])} cm"
     )
+
+
+def _f(v) -> str:
+    return "-" if v is None else f"{v:+.1f}"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n\n", 1)[1],
     )
     sub = parser.add_subparsers(dest="command", required=True)
@@ -558,6 +780,13 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--checkpoint", default=None)
     f.add_argument("--denoising-steps", type=int, default=None)
     f.add_argument("--json", action="store_true")
+    w = sub.add_parser("follow", help="does the first window move with the duck (same noise)?")
+    w.add_argument("--method", required=True, choices=METHODS[1:])
+    w.add_argument("--seeds", default="0-9")
+    w.add_argument("--n", type=int, default=8)
+    w.add_argument("--checkpoint", default=None)
+    w.add_argument("--denoising-steps", type=int, default=None)
+    w.add_argument("--json", action="store_true")
     d = sub.add_parser("data", help="pauses, sides, sinks, corrections, blocked frames")
     d.add_argument("paths", nargs="+")
     d.add_argument("--json", action="store_true")
@@ -571,19 +800,38 @@ def main(argv: list[str] | None = None) -> int:
             set_inference_threads()
             if args.trace < 0:
                 raise DiagnoseError("--trace should be 0 (off) or a step count.")
-            rows = rollout(args.method, parse_seeds(args.seeds), args.occlude, args.checkpoint, args.denoising_steps, args.trace)
+            rows = rollout(
+                args.method,
+                parse_seeds(args.seeds),
+                args.occlude,
+                args.checkpoint,
+                args.denoising_steps,
+                args.trace,
+            )
             for row in rows:
                 for tr in row.get("trace", []):
                     print(f"seed {row['seed']} " + " ".join(f"{k} {v}" for k, v in tr.items()))
             print(_fmt_rollout(rows))
-            result = {"method": args.method, "occlude": args.occlude, "episodes": rows, "summary": summary(rows)}
+            result = {
+                "method": args.method,
+                "occlude": args.occlude,
+                "episodes": rows,
+                "summary": summary(rows),
+            }
         elif args.command == "samples":
             if args.n < 1:
                 raise DiagnoseError("--n should be at least 1.")
             from policy.fast import set_inference_threads
 
             set_inference_threads()
-            rows = samples(args.method, parse_seeds(args.seeds), args.n, args.at_step, args.checkpoint, args.denoising_steps)
+            rows = samples(
+                args.method,
+                parse_seeds(args.seeds),
+                args.n,
+                args.at_step,
+                args.checkpoint,
+                args.denoising_steps,
+            )
             for row in rows:
                 print(
                     f"seed {row['seed']:5d} expert {row['expert_side']:5s}: right {row['right']:2d} left "
@@ -597,6 +845,16 @@ def main(argv: list[str] | None = None) -> int:
             tot["error_best_cm_mean"] = round(float(np.mean([r["error_best_cm"] for r in rows])), 2)
             print(f"all: {tot}")
             result = {"method": args.method, "at_step": args.at_step, "rows": rows, "total": tot}
+        elif args.command == "follow":
+            if args.n < 1:
+                raise DiagnoseError("--n should be at least 1.")
+            from policy.fast import set_inference_threads
+
+            set_inference_threads()
+            result = follow(
+                args.method, parse_seeds(args.seeds), args.n, args.checkpoint, args.denoising_steps
+            )
+            print(result)
         elif args.command == "fit":
             if args.n < 1 or args.every < 1:
                 raise DiagnoseError("--n and --every should be at least 1.")
@@ -605,7 +863,15 @@ def main(argv: list[str] | None = None) -> int:
             from policy.fast import set_inference_threads
 
             set_inference_threads()
-            result = fit(args.method, args.data, parse_seeds(args.episodes), args.n, args.every, args.checkpoint, args.denoising_steps)
+            result = fit(
+                args.method,
+                args.data,
+                parse_seeds(args.episodes),
+                args.n,
+                args.every,
+                args.checkpoint,
+                args.denoising_steps,
+            )
             for key, value in result.items():
                 if key != "rows":
                     print(f"{key:>26}: {value}")

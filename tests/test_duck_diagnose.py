@@ -1,0 +1,126 @@
+"""scripts/duck_diagnose.py's geometry (sides, sinks, replan motion, follow gain) and the
+one-line errors of it and scripts/measure_occlusion_demo.py (no policy is run here)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+dd = load("duck_diagnose")
+
+
+def test_sides_are_read_from_the_yaw_relative_to_the_duck_bearing():
+    duck = np.array([0.5, 0.0])
+    assert dd.side_of(float(dd.relative_yaw(1.4, duck))) == "right"
+    assert dd.side_of(float(dd.relative_yaw(-1.4, duck))) == "left"
+    assert dd.side_of(float(dd.relative_yaw(0.2, duck))) == "middle"
+    # The bearing counts: a duck off to the left turns the reference line with it.
+    off = np.array([0.5, 0.5 * math.tan(0.3)])
+    assert dd.relative_yaw(0.3 + 1.3, off) == pytest.approx(1.3)
+    assert dd.side_of(float(dd.relative_yaw(0.6, off))) == "middle"
+    # Wrapped: 3.1 rad and a bearing of -3.1 rad are 0.083 rad apart, not 6.2.
+    assert abs(float(dd.relative_yaw(3.1, np.array([-1.0, -0.0416])))) < 0.1
+
+
+def test_sink_events_count_dips_not_jitter():
+    surface_rel = np.array([0.2, 0.05, -0.01, -0.05, -0.07, -0.02, -0.06, 0.01, 0.05, -0.04, -0.07])
+    # one dip (-0.05 .. -0.06, the -0.02 in between is jitter), out above 0, a second dip
+    assert dd.sink_events(surface_rel) == [3, 9]
+    assert dd.sink_events(np.full(10, -0.02)) == []  # never 3 cm under: no sink
+    assert dd.sink_events(np.full(3, -0.05)) == [0]
+
+
+def test_sink_geometry_of_the_experts_right_side():
+    duck = np.array([0.5, 0.0])
+    bowl = duck + np.array([0.0, -0.13])  # 13 cm to the duck's right, seen from the robot
+    g = dd.sink_geometry(bowl, math.pi / 2, duck)  # leading axis (+x of the TCP) at the duck
+    assert g["dist_cm"] == pytest.approx(13.0)
+    assert g["around_deg"] == pytest.approx(-90.0)
+    assert g["align_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert abs(dd.sink_geometry(bowl, -math.pi / 2, duck)["align_deg"]) == pytest.approx(180.0)
+
+
+def test_side_flips_ignore_middle_windows():
+    assert dd.side_flips(["right", "middle", "right", "left", "left", "right"]) == 2
+    assert dd.side_flips(["middle", "middle"]) == 0
+
+
+def _log(jump_cm: float) -> dict:
+    """A bowl under water sliding at 1 cm per step along +x towards a duck at x = 1 m,
+    replanning every 8 steps; each new window starts `jump_cm` from the last action."""
+    acts, replan, x = [], [], 0.4
+    for t in range(32):
+        if t % 8 == 0 and t:
+            x += jump_cm / 100.0
+        elif t:
+            x += 0.01
+        acts.append([x, 0.0, 0.03])
+        replan.append(t % 8 == 0)
+    steps = len(acts) + 1
+    return {
+        "action": acts,
+        "replan": replan,
+        "duck": np.tile([1.0, 0.0, 0.1], (steps, 1)),
+    }
+
+
+def test_replan_motion_tells_a_continuing_slide_from_one_that_restarts():
+    jumps, advances = dd.replan_motion(_log(1.0), surface=0.10)
+    assert jumps == pytest.approx([1.0, 1.0, 1.0])
+    assert advances == pytest.approx([7.0, 7.0, 7.0])
+    jumps, _ = dd.replan_motion(_log(-3.0), surface=0.10)
+    assert jumps == pytest.approx([-3.0, -3.0, -3.0])
+    # Above the water nothing is counted.
+    assert dd.replan_motion(_log(1.0), surface=-0.5) == ([], [])
+
+
+def test_follow_gain_is_one_when_windows_move_with_the_duck_and_zero_when_they_do_not():
+    windows = np.zeros((3, 16, 7))
+    shift = np.array([0.08, 0.0])
+    moved = windows.copy()
+    moved[:, :, :2] += shift
+    assert dd.follow_gain(windows, moved, shift) == pytest.approx([1.0, 1.0, 1.0])
+    assert dd.follow_gain(windows, windows, shift) == pytest.approx([0.0, 0.0, 0.0])
+    half = windows.copy()
+    half[:, -1, 1] += 0.04  # sideways: does not count as following
+    assert dd.follow_gain(windows, half, shift) == pytest.approx([0.0, 0.0, 0.0])
+
+
+def test_parse_seeds():
+    assert dd.parse_seeds("10000-10002") == [10000, 10001, 10002]
+    assert dd.parse_seeds("0,3, 5") == [0, 3, 5]
+    for bad in ("a-b", "5-3", "", "-2", "1,,2"):
+        with pytest.raises(dd.DiagnoseError):
+            dd.parse_seeds(bad)
+
+
+def test_bad_input_is_one_line(capsys, tmp_path):
+    assert dd.main(["rollout", "--method", "expert", "--seeds", "x"]) == 2
+    assert dd.main(["data", str(tmp_path / "missing.zarr")]) == 2
+    assert dd.main(["rollout", "--method", "expert", "--denoising-steps", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error: ") for line in err)
+    assert "Traceback" not in "".join(err)
+
+
+def test_measure_occlusion_demo_refuses_bad_arguments_in_one_line(capsys):
+    m = load("measure_occlusion_demo")
+    assert m.main(["--runs", "0"]) == 2
+    assert m.main(["--first-seed", "-1"]) == 2
+    assert m.main(["--method", "expert"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error: ") for line in err)
