@@ -316,6 +316,12 @@ def drum_sampling(executor, moments: dict, num_samples: int, seed: int) -> dict:
     return out
 
 
+def stale_sampling(piece, cached: dict) -> bool:
+    """Whether a cached piece is a sampling run recorded before the figure drew what it draws
+    now (`SAMPLING_VERSION`): it is redone."""
+    return piece.kind == "sampling" and cached.get("sampling_version", 1) != SAMPLING_VERSION
+
+
 def _decision_record(executor, z_cm, head: float, threshold: float) -> dict | None:
     """What a picking sampler's last call (one decision per sample) chose among, or None for a
     method that does not pick. `z_cm`: (S, W) the executed windows' z, to check against."""
@@ -440,9 +446,8 @@ def run(args: argparse.Namespace) -> int:
             ckpt = checkpoints[piece.task][piece.method]
             path = _cache_path(cache, piece, seed, ckpt["fingerprint"])
             cached = None if args.fresh else _read_cache(path)
-            if piece.kind == "sampling" and cached is not None:
-                if cached.get("sampling_version", 1) != SAMPLING_VERSION:
-                    cached = None  # recorded before the figure drew what it draws now
+            if cached is not None and stale_sampling(piece, cached):
+                cached = None
             label = f"{piece.kind} {piece.method} on {piece.task}"
             if cached is not None:
                 bar.write(f"cached: {label} ({path.name})")

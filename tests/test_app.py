@@ -548,6 +548,7 @@ def test_bid_run_draws_candidates_kept_and_executed_in_their_own_strokes(duck):
     assert f"faint magenta, thin: the {n - k} of its {n} candidates it set aside" in legend
     assert "BID's 9 sampled windows" not in legend  # the plain line is replaced
     assert "blue: Diff-Control's 4 from the same observation (Compare)" in legend
+    assert "brown: the previous window (Diff-Control's condition; BID kept the" in legend
     assert panel.plot.shown == ("duck", (("bid", n), ("diff_control", 4)))
     click(panel.reset)
 

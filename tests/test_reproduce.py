@@ -314,3 +314,13 @@ def test_drum_sampling_records_bids_decisions_and_the_figure_draws_one(monkeypat
     assert titles[0] == "Diffusion Policy" and titles[1] == "BID (executed windows)"
     assert titles[2].startswith("BID: one decision") and len(shown[0].axes) == 6
     plt.close(shown[0])
+
+
+def test_sampling_pieces_cached_before_the_decisions_were_recorded_are_redone():
+    from app.reproduce import SAMPLING_VERSION, Piece, stale_sampling
+
+    sampling, evaluation = Piece("sampling", "drum", "bid", 10), Piece("eval", "drum", "bid", 25)
+    assert stale_sampling(sampling, {"sampling": {}})  # no version: written before it existed
+    assert stale_sampling(sampling, {"sampling_version": SAMPLING_VERSION - 1})
+    assert not stale_sampling(sampling, {"sampling_version": SAMPLING_VERSION})
+    assert not stale_sampling(evaluation, {"metrics": {}})

@@ -17,7 +17,7 @@ from viser import _messages
 
 from app.web.frame import Frame
 from app.web.mjviser import MjScene
-from app.web.overlays import PlanOverlay, color_name, selection_legend
+from app.web.overlays import PREVIOUS_COLOR, PlanOverlay, color_name, selection_legend
 from app.web.panel import VIEWS, Panel
 from app.web.policies import METHOD_LABELS
 from app.web.streaming import BROWSER_REPORT_JS, FRAME_MARKER_ID, frame_marker_html
@@ -143,7 +143,8 @@ class DemoView:
 
     def _show_selection_legend(self, plan) -> None:
         """In the panel's legend, a set drawn with a `Selection` (BID's candidates) gets one
-        line per stroke drawn (see `overlays.selection_legend`) instead of the plain one."""
+        line per stroke drawn (see `overlays.selection_legend`) instead of the plain one, and
+        the previous window's line says that it is what the kept ones are closest to."""
         if plan is None or (plan.selection is None and plan.compare_selection is None):
             return
         sets = [(plan.method, plan.samples, plan.selection, False)]
@@ -164,6 +165,15 @@ class DemoView:
                 lines[int(compare) : int(compare)] = ours
             else:
                 lines[at : at + 1] = ours
+            previous = f"- {PREVIOUS_COLOR[1]}: the previous window"
+            if plan.prev_window is not None and selection.kept < len(samples):
+                lines = [
+                    f"{previous} (Diff-Control's condition; {label} kept the candidates "
+                    "closest to it)"
+                    if line.startswith(previous)
+                    else line
+                    for line in lines
+                ]
         self.panel.legend.content = "\n".join(line for line in lines if line)
 
     def backlog(self) -> int:
