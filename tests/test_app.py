@@ -916,32 +916,6 @@ def test_cosine_view_with_the_shipped_checkpoints_shows_figure_2():
         app.stop()
 
 
-def test_typing_hit_the_drum_twice_makes_two_strikes_and_the_readout_says_2_of_2():
-    """The count in the instruction is the count struck: the episode's env asks for it."""
-    app = DemoApp(
-        task="drum",
-        port=0,
-        stream_hz=5.0,
-        policies=PolicyBook(availability=fake_availability, loader=loader),
-    )
-    try:
-        panel, session = app.panel, app.session
-        panel.policy.value = "Expert"
-        panel.compare.value = False
-        panel.instruction.value = "hit the drum twice"
-        assert panel.on_run(), panel.feedback.content
-        wait_for(lambda: session.frame.status != "running", timeout=120, what="the run to end")
-        frame = session.sync()
-        assert frame.status == "success", frame.status
-        assert frame.hits == 2 and frame.target_hits == 2
-        panel.draw(frame)
-        assert panel.hits.value == "2 of 2"
-        panel.instruction.value = "hit the drum seven times"
-        assert not panel.on_run() and "cannot honour 7" in panel.feedback.content
-    finally:
-        app.stop()
-
-
 def test_the_world_keeps_real_time_while_a_slow_policy_samples():
     """A policy that takes 0.35 s a window (3.5 control ticks). Asynchronously (the demo)
     the world goes on at real time while it samples, each window takes over the 4 or so
@@ -980,3 +954,67 @@ def test_the_world_keeps_real_time_while_a_slow_policy_samples():
         finally:
             session.stop()
     assert factors[True] > 0.9 and factors[False] < 0.85, factors
+
+
+def test_typing_hit_the_drum_twice_makes_two_strikes_and_the_readout_says_2_of_2():
+    """The count in the instruction is the count struck: the episode's env asks for it."""
+    app = DemoApp(
+        task="drum",
+        port=0,
+        stream_hz=5.0,
+        policies=PolicyBook(availability=fake_availability, loader=loader),
+    )
+    try:
+        panel, session = app.panel, app.session
+        panel.policy.value = "Expert"
+        panel.compare.value = False
+        panel.instruction.value = "hit the drum twice"
+        assert panel.on_run(), panel.feedback.content
+        wait_for(lambda: session.frame.status != "running", timeout=120, what="the run to end")
+        frame = session.sync()
+        assert frame.status == "success", frame.status
+        assert frame.hits == 2 and frame.target_hits == 2
+        panel.draw(frame)
+        assert panel.hits.value == "2 of 2"
+        panel.instruction.value = "hit the drum seven times"
+        assert not panel.on_run() and "cannot honour 7" in panel.feedback.content
+    finally:
+        app.stop()
+
+
+def test_compare_with_bid_sets_diff_control_against_bids_decision(duck):
+    """Compare with = BID beside a running Diff-Control: BID's one decision from the same
+    observation and previous window, its kept windows drawn; a method not offered is refused."""
+    panel, session = duck.panel, duck.session
+    panel.policy.value = "Diff-Control"
+    assert panel.compare_with.value == "Diffusion Policy"  # Diff-Control's default partner
+    panel.compare_with.value = "BID"
+    assert session.options.compare_with == "bid"
+    panel.compare.value = True
+    panel.samples.value = 2
+    panel.instruction.value = "scoop up the floating duck"
+    click(panel.run)
+    assert panel.status.value == "running", panel.feedback.content
+
+    def bid_compared() -> bool:
+        plan = session.frame.plan
+        return (
+            plan is not None
+            and plan.prev_window is not None  # BID's backward coherence needs a history
+            and plan.compare_selection is not None
+        )
+
+    wait_for(bid_compared, timeout=90, what="a replan with BID as Compare")
+    click(panel.pause)
+    plan = session.sync().plan
+    assert plan.method == "diff_control" and plan.compare_method == "bid"
+    assert plan.compare_selection.kept == BID_KEPT
+    assert plan.compare_samples.shape == (BID_CANDIDATES, 16, 7)
+    assert duck.overlay.visible_sets.get("compare") == BID_KEPT * 15
+    click(panel.reset)
+    panel.on_compare_with("Image-BC")
+    assert "not offered" in panel.feedback.content and session.options.compare_with == "bid"
+    with pytest.raises(ValueError, match="Compare with"):
+        session.set_options(compare_with="image_bc")
+    panel.compare_with.value = "Diffusion Policy"
+    assert session.options.compare_with == "diffusion_policy"

@@ -23,7 +23,7 @@ from app.instructions import check_instruction
 from app.web.frame import Frame, Plan
 from app.web.overlays import EXECUTED_COLOR, PREVIOUS_COLOR, color_name
 from app.web.plot import WindowPlot
-from app.web.policies import LABEL_METHODS, METHOD_LABELS, compare_partner
+from app.web.policies import COMPARE_METHODS, LABEL_METHODS, METHOD_LABELS
 from app.web.session import MAX_DENOISING_STEPS, MAX_SAMPLES, Session
 from app.web.tasks import LABEL_TASKS, TARGET_HITS, TASK_LABELS, TASKS
 
@@ -179,6 +179,20 @@ class Panel:
             def _(event: viser.GuiEvent) -> None:
                 session.set_options(compare=bool(self.compare.value))
 
+            self.compare_with = gui.add_dropdown(
+                "Compare with",
+                options=tuple(METHOD_LABELS[m] for m in COMPARE_METHODS),
+                initial_value=METHOD_LABELS[session.options.partner(session.options.method)],
+                hint="The method Compare samples beside the running policy (the same "
+                "observation and previous window): Diffusion Policy, Diff-Control or BID.",
+            )
+
+            @self.compare_with.on_update
+            def _(event: viser.GuiEvent) -> None:
+                if self._is_syncing():
+                    return
+                self.on_compare_with(self.compare_with.value)
+
             self.samples = gui.add_slider(
                 "Samples",
                 min=1,
@@ -243,14 +257,25 @@ class Panel:
             with self._sync():
                 self.policy.value = self._method_label(self.session.options.method)
             return
-        self.session.set_options(method=method)
+        options = self.session.set_options(method=method)
+        with self._sync():  # the partner shown follows the running method unless one was chosen
+            self.compare_with.value = METHOD_LABELS[options.partner(method)]
         self._enable_sampling(method)
         self._show_legend(self.session.frame, method)
+
+    def on_compare_with(self, label: str) -> None:
+        """Compare samples this method from the next replan on (its label, as listed)."""
+        method = LABEL_METHODS.get(label)
+        if method not in COMPARE_METHODS:
+            self.feedback.content = f"Refused: Compare with {label!r} is not offered."
+            return
+        self.session.set_options(compare_with=method)
+        self._show_legend(self.session.frame, self.session.options.method)
 
     def _enable_sampling(self, method: str) -> None:
         """The sampling controls do nothing for the scripted expert: off while it is chosen."""
         expert = method == "expert"
-        for handle in (self.compare, self.samples, self.denoising):
+        for handle in (self.compare, self.compare_with, self.samples, self.denoising):
             handle.disabled = expert
 
     def refused(self, why: str) -> None:
@@ -278,6 +303,7 @@ class Panel:
             self.policy.options = tuple(options)
             self.policy.value = self._method_label(session.options.method, available)
             self.compare.value = session.options.compare
+            self.compare_with.value = METHOD_LABELS[session.options.partner(session.options.method)]
             self.occlude.value = False
         self._enable_sampling(session.options.method if robot else "diff_control")
         by_reason: dict[str, list[str]] = {}
@@ -300,6 +326,7 @@ class Panel:
             self.camera,
             self.policy,
             self.compare,
+            self.compare_with,
             self.availability,
             self.plot.handle,
             self.spread,
@@ -392,7 +419,7 @@ class Panel:
                 f"{color_name(method)}: {METHOD_LABELS[method]}'s sampled windows "
                 "(from the first replan on)"
             )
-            other = compare_partner(method)
+            other = self.session.options.partner(method)
             if self.compare.value:
                 lines.append(f"{color_name(other)}: {METHOD_LABELS[other]}'s (Compare)")
         else:

@@ -23,6 +23,13 @@ METHOD_LABELS: dict[str, str] = {
 LABEL_METHODS = {label: method for method, label in METHOD_LABELS.items()}
 
 
+#: What Compare can sample beside the running policy: the stochastic methods, whose samples
+#: show a distribution (a regression baseline's N windows are one window N times).
+COMPARE_METHODS: tuple[str, ...] = tuple(
+    m for m in METHOD_LABELS if m != "expert" and catalogue.method(m).spec.stochastic
+)
+
+
 def compare_partner(method: str) -> str:
     """The policy whose samples `Compare` overlays: the other of the two diffusion methods;
     for BID (Diffusion Policy decoded statefully without training), Diff-Control, the

@@ -26,7 +26,7 @@ import numpy as np
 from app import catalogue
 from app.episode import Episode, ExpertDriver, PolicyDriver, SamplerSettings
 from app.web.frame import Frame, Plan, frozen
-from app.web.policies import METHOD_LABELS, PolicyBook, compare_partner
+from app.web.policies import COMPARE_METHODS, METHOD_LABELS, PolicyBook, compare_partner
 from app.web.sampler import OverlayRequest, OverlaySampler, clamp_denoising
 from app.web.streaming import BrowserReports, StreamRate
 from app.web.tasks import TASKS, failure_reason
@@ -50,13 +50,16 @@ class Options:
         method: the policy the next Run starts.
         num_samples: windows sampled and drawn per replan (the first is executed).
         denoising_steps: inference steps of the diffusion methods (None: each policy's own).
-        compare: also sample the other diffusion method at each replan.
+        compare: also sample another method at each replan.
+        compare_with: the method Compare samples (None, or the running method itself: its
+            default partner, `app.web.policies.compare_partner`).
     """
 
     method: str
     num_samples: int = 8
     denoising_steps: int | None = None
     compare: bool = True
+    compare_with: str | None = None
 
     def __post_init__(self) -> None:
         if self.method not in METHOD_LABELS:
@@ -66,6 +69,16 @@ class Options:
         steps = self.denoising_steps
         if steps is not None and not 1 <= int(steps) <= MAX_DENOISING_STEPS:
             raise ValueError(f"Denoising steps should be 1 to {MAX_DENOISING_STEPS}, got {steps}.")
+        if self.compare_with is not None and self.compare_with not in COMPARE_METHODS:
+            raise ValueError(
+                f"Compare with {self.compare_with!r}? Expected one of {', '.join(COMPARE_METHODS)}."
+            )
+
+    def partner(self, running: str) -> str:
+        """The method Compare samples beside `running`."""
+        if self.compare_with is None or self.compare_with == running:
+            return compare_partner(running)
+        return self.compare_with
 
 
 class View(Protocol):
@@ -260,9 +273,16 @@ class Session:
         self._wake.set()
 
     def set_options(self, **changes) -> Options:
-        """Replace `method`, `num_samples`, `denoising_steps` or `compare` (checked; takes
-        effect at the next replan, the method at the next Run). Raises ValueError."""
-        unknown = set(changes) - {"method", "num_samples", "denoising_steps", "compare"}
+        """Replace `method`, `num_samples`, `denoising_steps`, `compare` or `compare_with`
+        (checked; takes effect at the next replan, the method at the next Run). Raises
+        ValueError."""
+        unknown = set(changes) - {
+            "method",
+            "num_samples",
+            "denoising_steps",
+            "compare",
+            "compare_with",
+        }
         if unknown:
             raise ValueError(f"Unknown session option {sorted(unknown)[0]!r}.")
         with self._options_lock:  # two tabs' changes at once: neither is lost
@@ -653,7 +673,7 @@ class Session:
         options = self.options
         # The next replan samples with the panel's newest settings.
         run.episode.driver.sampler = self._sampler_settings(run.executor)
-        other = compare_partner(run.method) if options.compare else None
+        other = options.partner(run.method) if options.compare else None
         if other is not None and self.policies.available(self.task).get(other) is not None:
             other = None
         compare = None
