@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
 from functools import partial
 from pathlib import Path
@@ -34,6 +35,47 @@ POLL_S = 0.005
 
 class MeasureError(Exception):
     """A bad argument or a run that could not be made, in one line."""
+
+
+class StepGate:
+    """Holds the simulation thread for a moment after the env's `at`-th step since its last
+    reset, until the script has queued its "Occlude camera" command, so that the command
+    runs before the next control step (polling the published frames from another thread
+    under load ticked it one or two steps late). Used through `Session(make_env=...)`; the
+    occlusion itself goes through the demo's own `request_occluded`, as the checkbox does."""
+
+    def __init__(self, make_env) -> None:
+        self._make_env = make_env
+        self.at: int | None = None
+        self.reached = threading.Event()
+        self.queued = threading.Event()
+
+    def arm(self, at: int | None) -> None:
+        self.at = at
+        self.reached.clear()
+        self.queued.clear()
+
+    def make_env(self, task: str):
+        import gymnasium
+
+        gate = self
+
+        class Gated(gymnasium.Wrapper):
+            steps = 0
+
+            def reset(self, **kwargs):
+                self.steps = 0
+                return self.env.reset(**kwargs)
+
+            def step(self, action):
+                out = self.env.step(action)
+                self.steps += 1
+                if gate.at is not None and self.steps == gate.at and not gate.reached.is_set():
+                    gate.reached.set()
+                    gate.queued.wait(10.0)
+                return out
+
+        return Gated(self._make_env(task))
 
 
 def wait_for_step(session, step: int, timeout: float) -> int:
@@ -58,20 +100,39 @@ def wait_for_end(session, timeout: float):
     raise MeasureError(f"A run did not end within {timeout:.0f} s.")
 
 
-def one_run(session, method: str, instruction: str, seed: int, occlude_at: int | None) -> dict:
+def one_run(
+    session, gate: StepGate, method: str, instruction: str, seed: int, occlude_at: int | None
+) -> dict:
     """Reset to `seed`, Run `method`, tick "Occlude camera" after `occlude_at` control steps
     (None: never); returns what happened."""
+    gate.arm(None)
     session.request_reset(seed).result(60)
+    gate.arm(occlude_at)
     session.request_run(method, instruction, None).result(120)
+    # A frame published after the Run (the panel reads the same): the run is going.
+    frame = session.sync(60)
+    if frame.status not in ("running", "paused"):
+        raise MeasureError(f"Seed {seed}: the run did not start ({frame.status}: {frame.message}).")
     start = time.monotonic()
     occluded_at = None
     if occlude_at is not None:
-        if wait_for_step(session, occlude_at, RUN_TIMEOUT_S) >= occlude_at:
-            session.request_occluded(True).result(30)
-            # Commands run in order on the simulation thread: this reads the step at which
-            # the board went up.
-            occluded_at = session.submit(lambda: session.steps).result(30)
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while not gate.reached.wait(0.1):
+            if session.frame.status not in ("running", "paused"):
+                break  # ended before that step: nothing to occlude
+            if time.monotonic() > deadline:
+                raise MeasureError(f"Seed {seed}: step {occlude_at} was not reached in time.")
+        if gate.reached.is_set():
+            future = session.request_occluded(True)
+            # Queued behind it before the world goes on, so both run in the same pass of
+            # the simulation thread: the step at which the board went up.
+            readback = session.submit(lambda: session.steps)
+            gate.queued.set()
+            future.result(30)
+            occluded_at = readback.result(30)
     frame = wait_for_end(session, RUN_TIMEOUT_S)
+    if not (frame.status == "success" or frame.status.startswith("failed")):
+        raise MeasureError(f"Seed {seed}: the run ended as {frame.status!r}: {frame.message}")
     return {
         "seed": seed,
         "success": frame.status == "success",
@@ -127,7 +188,14 @@ def measure(args) -> dict:
         raise MeasureError(f"--method should be one of {names}; got {args.method!r}.")
     set_inference_threads()  # as `diffcontrol demo`
     load_before = os.getloadavg()
-    session = Session("duck", policies=PolicyBook(loader=partial(load_executor, fast=True)))
+    from app.web.session import default_make_env
+
+    gate = StepGate(default_make_env)
+    session = Session(
+        "duck",
+        policies=PolicyBook(loader=partial(load_executor, fast=True)),
+        make_env=gate.make_env,
+    )
     session.start()
     try:
         why = session.policies.available("duck").get(args.method)
@@ -141,7 +209,7 @@ def measure(args) -> dict:
         occlude_at = None if args.occlude_at < 0 else args.occlude_at
         runs = []
         for i in range(args.runs):
-            row = one_run(session, args.method, instruction, args.first_seed + i, occlude_at)
+            row = one_run(session, gate, args.method, instruction, args.first_seed + i, occlude_at)
             runs.append(row)
             print(
                 f"seed {row['seed']}: {row['status']} after {row['steps']} steps; occluded at step "
@@ -152,9 +220,14 @@ def measure(args) -> dict:
     finally:
         session.stop()
     wins = sum(r["success"] for r in runs)
+    when = (
+        "camera never occluded"
+        if args.occlude_at < 0
+        else f"camera occluded at step {args.occlude_at}"
+    )
     load_after = os.getloadavg()
     print(
-        f"{METHOD_LABELS[args.method]}, camera occluded at step {args.occlude_at}: {wins} of "
+        f"{METHOD_LABELS[args.method]}, {when}: {wins} of "
         f"{len(runs)} runs succeeded (seeds {args.first_seed}-{args.first_seed + len(runs) - 1}, "
         f"samples {args.samples}, compare {'off' if args.no_compare else 'on'}; "
         f"load average {load_before[0]:.1f} before, {load_after[0]:.1f} after, {os.cpu_count()} CPUs)"
