@@ -104,6 +104,23 @@ def scheduler_update(
 # The restructured network
 
 
+#: True while a graph is exported for onnxruntime (`_onnx_layout`): the operators below then
+#: trace into the forms onnxruntime's CPU provider runs fastest (docs/bench.md): each Conv1d
+#: as a Conv2d of height 1 (its NCHWc kernels), each GroupNorm as one LayerNormalization over
+#: (C / G) x T rows (no Shape operators for the batch). Eager torch keeps the plain forms.
+_ONNX_LAYOUT = False
+
+
+@contextlib.contextmanager
+def _onnx_layout():
+    global _ONNX_LAYOUT
+    before, _ONNX_LAYOUT = _ONNX_LAYOUT, True
+    try:
+        yield
+    finally:
+        _ONNX_LAYOUT = before
+
+
 class _Conv(nn.Module):
     """Conv1d weights of one or more stacked branches (groups = branches)."""
 
@@ -115,6 +132,17 @@ class _Conv(nn.Module):
         self.stride, self.padding, self.groups = first.stride, first.padding, len(convs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _ONNX_LAYOUT:
+            y = F.conv2d(
+                x[:, :, None, :],
+                self.weight[:, :, None, :],
+                self.bias,
+                (1, self.stride[0]),
+                (0, self.padding[0]),
+                1,
+                self.groups,
+            )
+            return y[:, :, 0, :]
         return F.conv1d(x, self.weight, self.bias, self.stride, self.padding, 1, self.groups)
 
 
@@ -129,6 +157,12 @@ class _Norm(nn.Module):
         self.eps = norms[0].eps
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _ONNX_LAYOUT:
+            # the same statistics: each (sample, group) row of C / G channels x T steps
+            c, t = int(self.weight.numel()), int(x.shape[2])
+            row = (c // self.groups) * t
+            y = F.layer_norm(x.reshape(-1, row), (row,), eps=self.eps).reshape(-1, c, t)
+            return y * self.weight[:, None] + self.bias[:, None]
         return F.group_norm(x, self.groups, self.weight, self.bias, self.eps)
 
 
@@ -369,7 +403,7 @@ class _OrtModule:
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp")
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), _onnx_layout():
                 warnings.simplefilter("ignore")
                 torch.onnx.export(
                     module,
@@ -407,7 +441,7 @@ BACKENDS = ("auto", "onnxruntime", "torch")
 #: network saves is a small part of the time (docs/bench.md).
 EAGER_FROM_WINDOWS = 32
 #: bumped when the exported graphs change, so stale cached ones are not reused.
-_GRAPH_VERSION = "1"
+_GRAPH_VERSION = "2"
 _warned: set[str] = set()
 
 
