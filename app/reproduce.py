@@ -108,6 +108,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(default 25; --quick: 2)",
     )
     p.add_argument("--no-counts", action="store_true", help="skip the drum's counting experiment")
+    p.add_argument(
+        "--experiments",
+        nargs="+",
+        metavar="KIND",
+        help="run only these experiments (eval, occlusion, move_duck, sampling, count_N, "
+        "held_out_N); the table and figures then hold only those",
+    )
     p.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD")
     p.add_argument("--tasks", nargs="+", default=list(TASKS), metavar="TASK")
     p.add_argument("--seed", type=int, default=0, help="first evaluation seed offset (default 0)")
@@ -150,6 +157,13 @@ def _settings(args: argparse.Namespace) -> dict:
     if bad:
         raise CliError(f"Unknown task(s) {', '.join(bad)}; expected {', '.join(TASKS)}.")
     out["no_counts"] = bool(getattr(args, "no_counts", False))
+    kinds = getattr(args, "experiments", None)
+    bad = [k for k in kinds or () if k not in EXPERIMENTS]
+    if bad:
+        raise CliError(
+            f"Unknown experiment(s) {', '.join(bad)}; expected {', '.join(EXPERIMENTS)}."
+        )
+    out["experiments"] = list(kinds) if kinds else list(EXPERIMENTS)
     out["methods"] = [m for m in METHODS if m in args.methods]
     out["tasks"] = [t for t in TASKS if t in args.tasks]
     default_out = REPO / "docs" / "results" / ("quick" if args.quick else "")
@@ -390,6 +404,8 @@ def _plan(settings: dict) -> tuple[dict, dict, list[Piece]]:
             if family not in task(name).experiments:
                 continue
             if settings["no_counts"] and family == "counts":
+                continue
+            if kind not in settings["experiments"]:
                 continue
             for m in checkpoints.get(name, {}):
                 pieces.append(Piece(kind, name, m, settings[count_key]))
