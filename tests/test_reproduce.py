@@ -142,6 +142,18 @@ def test_help_lists_the_options():
         assert option in res.stdout
 
 
+def test_unknown_experiment_is_one_line_exit_2_and_nothing_is_written(assets, tmp_path):
+    res = subprocess.run(
+        [sys.executable, "-m", "app.reproduce", "--experiments", "count_3", "--out",
+         str(tmp_path / "out")],
+        cwd=REPO, env=_env(assets), capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert res.returncode == 2
+    (line,) = res.stderr.strip().splitlines()
+    assert "Unknown experiment(s) count_3; expected eval," in line and "held_out_5" in line
+    assert not (tmp_path / "out").exists()
+
+
 def test_unknown_method_is_one_line_exit_2(assets, tmp_path):
     res = subprocess.run(
         [sys.executable, "-m", "app.reproduce", "--methods", "gpt", "--out", str(tmp_path)],
