@@ -104,10 +104,11 @@ def scheduler_update(
 # The restructured network
 
 
-#: True while a graph is exported for onnxruntime (`_onnx_layout`): the operators below then
-#: trace into the forms onnxruntime's CPU provider runs fastest (docs/bench.md): each Conv1d
-#: as a Conv2d of height 1 (its NCHWc kernels), each GroupNorm as one LayerNormalization over
-#: (C / G) x T rows (no Shape operators for the batch). Eager torch keeps the plain forms.
+#: True while a graph is exported for onnxruntime (`_onnx_layout`): the network then runs on
+#: (B, C, 1, T) tensors and traces into the forms onnxruntime's CPU provider runs fastest
+#: (docs/bench.md): every Conv1d as a Conv2d of height 1, every GroupNorm as one
+#: LayerNormalization over (C / G) x T rows (no Shape operators for the batch). Eager torch
+#: keeps the plain (B, C, T) forms.
 _ONNX_LAYOUT = False
 
 
@@ -132,18 +133,31 @@ class _Conv(nn.Module):
         self.stride, self.padding, self.groups = first.stride, first.padding, len(convs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _ONNX_LAYOUT:
-            y = F.conv2d(
-                x[:, :, None, :],
-                self.weight[:, :, None, :],
-                self.bias,
-                (1, self.stride[0]),
-                (0, self.padding[0]),
-                1,
-                self.groups,
-            )
-            return y[:, :, 0, :]
+        if _ONNX_LAYOUT:  # x (B, C, 1, T)
+            return _conv_2d(x, self.weight, self.bias, self.stride, self.padding, self.groups)
         return F.conv1d(x, self.weight, self.bias, self.stride, self.padding, 1, self.groups)
+
+
+def _conv_2d(x, weight, bias, stride, padding, groups=1) -> torch.Tensor:
+    """A Conv1d's weights applied to (B, C, 1, T) as a height-1 Conv2d."""
+    return F.conv2d(x, weight[:, :, None, :], bias, (1, stride[0]), (0, padding[0]), 1, groups)
+
+
+def _module_2d(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """A torch Conv1d / ConvTranspose1d / Identity of the U-Net applied to (B, C, 1, T)."""
+    if isinstance(module, nn.ConvTranspose1d):
+        return F.conv_transpose2d(
+            x,
+            module.weight[:, :, None, :],
+            module.bias,
+            (1, module.stride[0]),
+            (0, module.padding[0]),
+            (0, module.output_padding[0]),
+            module.groups,
+        )
+    if isinstance(module, nn.Conv1d):
+        return _conv_2d(x, module.weight, module.bias, module.stride, module.padding, module.groups)
+    return module(x)
 
 
 class _Norm(nn.Module):
@@ -157,12 +171,12 @@ class _Norm(nn.Module):
         self.eps = norms[0].eps
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _ONNX_LAYOUT:
+        if _ONNX_LAYOUT:  # x (B, C, 1, T)
             # the same statistics: each (sample, group) row of C / G channels x T steps
-            c, t = int(self.weight.numel()), int(x.shape[2])
+            c, t = int(self.weight.numel()), int(x.shape[-1])
             row = (c // self.groups) * t
-            y = F.layer_norm(x.reshape(-1, row), (row,), eps=self.eps).reshape(-1, c, t)
-            return y * self.weight[:, None] + self.bias[:, None]
+            y = F.layer_norm(x.reshape(-1, row), (row,), eps=self.eps).reshape(-1, c, 1, t)
+            return y * self.weight[:, None, None] + self.bias[:, None, None]
         return F.group_norm(x, self.groups, self.weight, self.bias, self.eps)
 
 
@@ -317,12 +331,18 @@ class LeanDenoiser(nn.Module):
     def forward(
         self, x: torch.Tensor, film: torch.Tensor, control: torch.Tensor | None = None
     ) -> torch.Tensor:
+        two_d = _ONNX_LAYOUT  # (B, C, 1, T) throughout (the exported graph)
+        conv = _module_2d if two_d else (lambda module, t: module(t))
         h = x.transpose(1, 2)
+        film = film[:, :, None]
+        if two_d:
+            h, film = h[:, :, None, :], film[..., None]
+            control = None if control is None else control[:, :, None, :]
         inp = h
         if self.stacked:
             h = torch.cat([h, h + control], dim=1)
         # One split of the FiLM row for all blocks (one operator, not two per block).
-        pieces = iter(torch.split(film[:, :, None], self.film_pieces, dim=1))
+        pieces = iter(torch.split(film, self.film_pieces, dim=1))
         films = {id(b): [next(pieces) for _ in b.film_pieces] for b in self.blocks}
 
         def block(blk: _ResBlock, inp: torch.Tensor) -> torch.Tensor:
@@ -338,18 +358,20 @@ class LeanDenoiser(nn.Module):
 
         skips, h = down_mid(h, self.down, self.downsample, self.mid)
         if self.stacked:
-            skips = [m(s) for m, s in zip(self.merge[:-1], skips, strict=True)]
-            h = self.merge[-1](h)
+            skips = [conv(m, s) for m, s in zip(self.merge[:-1], skips, strict=True)]
+            h = conv(self.merge[-1], h)
         if self.separate:
             copy_skips, copy_mid = down_mid(
                 inp + control, self.copy_down, self.copy_downsample, self.copy_mid
             )
-            skips = [s + m(c) for m, s, c in zip(self.merge[:-1], skips, copy_skips, strict=True)]
-            h = h + self.merge[-1](copy_mid)
+            merged = zip(self.merge[:-1], skips, copy_skips, strict=True)
+            skips = [s + conv(m, c) for m, s, c in merged]
+            h = h + conv(self.merge[-1], copy_mid)
         for (res1, res2), up in zip(self.up, self.upsample, strict=True):
             h = torch.cat([h, skips.pop()], dim=1)
-            h = up(block(res2, block(res1, h)))
-        return self.final_conv(self.final[0](h)).transpose(1, 2)
+            h = conv(up, block(res2, block(res1, h)))
+        out = conv(self.final_conv, self.final[0](h))
+        return (out[:, :, 0, :] if two_d else out).transpose(1, 2)
 
 
 class LeanStep(nn.Module):
@@ -441,7 +463,7 @@ BACKENDS = ("auto", "onnxruntime", "torch")
 #: network saves is a small part of the time (docs/bench.md).
 EAGER_FROM_WINDOWS = 32
 #: bumped when the exported graphs change, so stale cached ones are not reused.
-_GRAPH_VERSION = "2"
+_GRAPH_VERSION = "3"
 _warned: set[str] = set()
 
 
