@@ -429,10 +429,10 @@ class Session:
             if self.late_windows * 4 > self.replans:
                 lines.append(
                     f"{self.late_windows} of {self.replans} windows came late (a replan takes "
-                    f"{self.latency_ms:.0f} ms, more than the {1000 * self.control_dt * 8:.0f} "
-                    "ms a window lasts): the arm held still while it waited. Fewer "
-                    "**Samples**, **Compare** off or fewer **Denoising steps** help; so does a "
-                    "quieter machine."
+                    f"{self.latency_ms:.0f} ms, longer than what is left of the window being "
+                    "executed): the arm held still while it waited. Fewer **Samples**, "
+                    "**Compare** off or fewer **Denoising steps** help; so does a quieter "
+                    "machine."
                 )
         if self.status == "running" and rtf is not None and rtf < SLOW_REALTIME:
             latency = (
