@@ -1018,3 +1018,18 @@ def test_compare_with_bid_sets_diff_control_against_bids_decision(duck):
         session.set_options(compare_with="image_bc")
     panel.compare_with.value = "Diffusion Policy"
     assert session.options.compare_with == "diffusion_policy"
+
+
+def test_the_page_says_when_windows_come_late():
+    from app.web.session import Session
+
+    session = Session("drum", policies=PolicyBook(availability=fake_availability, loader=loader))
+    try:
+        assert session.asynchronous  # the demo's default
+        session.status, session.replans, session.latency_ms = "running", 8, 1200.0
+        session.late_windows = 3
+        assert "3 of 8 windows came late" in session._hint() and "1200 ms" in session._hint()
+        session.late_windows = 1  # one in eight: not worth a hint
+        assert "came late" not in session._hint()
+    finally:
+        session.stop()
