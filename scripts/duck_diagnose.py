@@ -238,15 +238,30 @@ def trace_rows(log: dict, surface: float, every: int = 4) -> list[dict]:
     return out
 
 
+def window_advance_cm(windows: np.ndarray, duck_xy, h: int) -> np.ndarray:
+    """(N,) how far each window (N, W, A) carries the bowl towards the duck over its first h
+    actions (cm): (w[h-1] - w[0]) projected on the direction w[0] -> duck."""
+    windows = np.asarray(windows, dtype=float)
+    d = np.asarray(duck_xy, dtype=float)[None] - windows[:, 0, :2]
+    u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    return np.sum((windows[:, h - 1, :2] - windows[:, 0, :2]) * u, axis=1) * 100.0
+
+
 def rollout(
-    method, seeds, occlude=False, checkpoint=None, denoising_steps=None, trace=0
+    method, seeds, occlude=False, checkpoint=None, denoising_steps=None, trace=0, spread=0
 ) -> list[dict]:
     """Run one episode per seed and return each episode's `summarize_episode` (with
-    `trace_rows` every `trace` steps if trace > 0)."""
+    `trace_rows` every `trace` steps if trace > 0). With `spread` N > 0, at every replan
+    with the bowl sunk N more windows are drawn from the same observation and condition
+    (the sampler's generator saved and restored, so the rollout is the one without them)
+    and their advances towards the duck kept: are the windows a mix of "hold" and "slide",
+    or all slow?"""
     from app.catalogue import EvalProtocol, task
     from app.episode import Episode, Occlude
 
-    driver, _ = _driver(method, checkpoint, denoising_steps)
+    driver, executor = _driver(method, checkpoint, denoising_steps)
+    if spread and executor is None:
+        raise DiagnoseError("--spread needs a policy (the expert draws no windows).")
     env = task("duck").make_env()
     schedule = [Occlude(start=EvalProtocol().occlude_from_step)] if occlude else []
     out = []
@@ -262,6 +277,7 @@ def rollout(
                 "window_rel_yaw": [],
                 "action": [],
                 "replan": [],
+                "spread": [],
             }
 
             def observe(event, log=log):
@@ -276,6 +292,22 @@ def rollout(
                     w = np.asarray(event.plan.window)
                     rel = relative_yaw(np.mean(w[:, 5]), log["duck"][-2][:2])
                     log["window_rel_yaw"].append(float(rel))
+                    h = len(event.plan.actions)
+                    sunk = w[0, 2] - surface < -SUNK_M
+                    if spread and sunk and event.plan.observation is not None:
+                        state = executor.generator.get_state()
+                        extra = executor.sample(
+                            event.plan.observation, spread, prev_window=event.plan.prev_window
+                        )
+                        executor.generator.set_state(state)
+                        duck_xy = log["duck"][-2][:2]
+                        log["spread"].append(
+                            {
+                                "step": event.plan.step,
+                                "executed_cm": float(window_advance_cm(w[None], duck_xy, h)[0]),
+                                "samples_cm": window_advance_cm(extra, duck_xy, h).tolist(),
+                            }
+                        )
 
             episode = Episode(env, driver, seed, perturbations=schedule, observer=observe)
             result = episode.run()
@@ -283,6 +315,8 @@ def rollout(
             if method == "expert":
                 log["strategy"] = driver.expert.strategy
             row = summarize_episode(log, surface)
+            if spread:
+                row["spread"] = log["spread"]
             if trace:
                 row["trace"] = trace_rows(log, surface, every=trace)
             out.append(row)
@@ -744,6 +778,35 @@ def _summary_line(rows: list[dict]) -> str:
     )
 
 
+def spread_summary(rows: list[dict]) -> dict:
+    """Over every sunk replan of `rollout(spread=N)`: the advances of the extra windows."""
+    samples = [a for r in rows for sp in r.get("spread", []) for a in sp["samples_cm"]]
+    executed = [sp["executed_cm"] for r in rows for sp in r.get("spread", [])]
+    if not samples:
+        return {"replans": 0}
+    a = np.asarray(samples)
+    return {
+        "replans": len(executed),
+        "samples": int(len(a)),
+        "advance_median_cm": float(np.median(a)),
+        "hold_below_2cm": float(np.mean(a < 2.0)),
+        "slide_above_5cm": float(np.mean(a > 5.0)),
+        "executed_median_cm": float(np.median(executed)),
+    }
+
+
+def _fmt_spread(rows: list[dict]) -> str:
+    s = spread_summary(rows)
+    if not s["replans"]:
+        return "spread: no replan with the bowl sunk"
+    return (
+        f"spread over {s['replans']} sunk replans, {s['samples']} extra windows: advance towards "
+        f"the duck median {s['advance_median_cm']:.1f} cm, {100 * s['hold_below_2cm']:.0f} % under 2 cm, "
+        f"{100 * s['slide_above_5cm']:.0f} % over 5 cm (executed windows: median "
+        f"{s['executed_median_cm']:.1f} cm)"
+    )
+
+
 def _f(v) -> str:
     return "-" if v is None else f"{v:+.1f}"
 
@@ -762,6 +825,13 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--checkpoint", default=None)
     r.add_argument("--denoising-steps", type=int, default=None)
     r.add_argument("--trace", type=int, default=0, metavar="K", help="also print every K-th step")
+    r.add_argument(
+        "--spread",
+        type=int,
+        default=0,
+        metavar="N",
+        help="at each replan with the bowl sunk, draw N more windows and print their advances",
+    )
     r.add_argument("--json", action="store_true")
     s = sub.add_parser("samples", help="N windows from one observation: how many per side")
     s.add_argument("--method", required=True, choices=METHODS[1:])
@@ -798,8 +868,8 @@ def main(argv: list[str] | None = None) -> int:
             from policy.fast import set_inference_threads
 
             set_inference_threads()
-            if args.trace < 0:
-                raise DiagnoseError("--trace should be 0 (off) or a step count.")
+            if args.trace < 0 or args.spread < 0:
+                raise DiagnoseError("--trace and --spread should be 0 (off) or a count.")
             rows = rollout(
                 args.method,
                 parse_seeds(args.seeds),
@@ -807,11 +877,14 @@ def main(argv: list[str] | None = None) -> int:
                 args.checkpoint,
                 args.denoising_steps,
                 args.trace,
+                args.spread,
             )
             for row in rows:
                 for tr in row.get("trace", []):
                     print(f"seed {row['seed']} " + " ".join(f"{k} {v}" for k, v in tr.items()))
             print(_fmt_rollout(rows))
+            if args.spread:
+                print(_fmt_spread(rows))
             result = {
                 "method": args.method,
                 "occlude": args.occlude,

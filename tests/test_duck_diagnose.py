@@ -124,3 +124,12 @@ def test_measure_occlusion_demo_refuses_bad_arguments_in_one_line(capsys):
     assert m.main(["--method", "expert"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("error: ") for line in err)
+
+
+def test_window_advance_is_measured_towards_the_duck_over_the_executed_steps():
+    w = np.zeros((2, 16, 7))
+    w[0, :, 0] = 0.4 + 0.01 * np.arange(16)  # 1 cm per step towards a duck at x = 1
+    w[1, :, 1] = 0.01 * np.arange(16)  # sideways: no advance
+    adv = dd.window_advance_cm(w, np.array([1.0, 0.0]), h=8)
+    assert adv == pytest.approx([7.0, 0.0], abs=1e-9)
+    assert dd.window_advance_cm(w[:1], np.array([0.0, 0.0]), h=8)[0] == pytest.approx(-7.0)
