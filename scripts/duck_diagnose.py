@@ -3,7 +3,10 @@
     python scripts/duck_diagnose.py rollout --method diff_control --seeds 10000-10004
     python scripts/duck_diagnose.py rollout --method expert --seeds 10000-10004
     python scripts/duck_diagnose.py rollout --method diffusion_policy --seeds 0-9 --occlude
+    python scripts/duck_diagnose.py rollout --method diff_control --seeds 10000 --trace 1 --spread 16
     python scripts/duck_diagnose.py samples --method diff_control --seeds 0-9 --n 16 --at-step 16
+    python scripts/duck_diagnose.py follow --method diffusion_policy --seeds 10000-10004
+    python scripts/duck_diagnose.py fit --method diffusion_policy --data data/duck_v2.zarr --episodes 0-19
     python scripts/duck_diagnose.py data data/duck_v2.zarr data/duck.zarr
 
 The scoop is read from geometry only, the same way for the expert, a policy and a dataset:
@@ -18,12 +21,18 @@ The scoop is read from geometry only, the same way for the expert, a policy and 
   round the duck and whether the bowl's leading axis points at the duck (yaw alignment).
 - **under**: the closest the bowl's centre comes to the duck's while sunk (the expert ends its
   slide within 1.2 cm; UNDER_CM counts as under).
+- **advance**: how far a window carries the bowl towards the duck over the h actions executed
+  from it (while sunk; the expert slides 0.8-1.2 cm per step), and the jump at each replan.
 
 `rollout` runs episodes through `app.episode.Episode` (the evaluation's loop, `--occlude` is
 its protocol: blocked from control step 20) and prints one line per episode and a summary;
 `samples` draws N windows from one observation (at the reset, or after the expert's first K
 steps with Diff-Control conditioned on the expert's own window) and counts their sides;
-`data` prints a dataset's pauses, sides, sinks and blocked frames. `--json` prints one JSON
+`follow` moves the duck 8 cm at the reset and measures how much the first window follows
+(same noise); `fit` compares sampled windows with the recorded ones on a dataset's own
+observations; `data` prints a dataset's pauses, sides, sinks, blocked frames and how
+ambiguous its sunk phase is (`wet_ambiguity`). `rollout --spread N` also draws N windows at
+every sunk replan (the rollout unchanged). `--json` prints one JSON
 object last. Seeds: "10000-10004" or "0,3,5".
 """
 
