@@ -341,12 +341,14 @@ def count_figure(
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     for m in methods:
         colour = catalogue.method(m).hex_colour
-        for kind, style, suffix in (("trained", "-", ""), ("held_out", "--", " (held-out)")):
+        for kind, style, label in (("trained", "-", _label(m)), ("held_out", "--", None)):
             points = sorted(data[m].get(kind, {}).items())
             if points:
                 n, rate = zip(*points, strict=True)
-                ax.plot(n, 100 * np.asarray(rate), style, marker="o", color=colour,
-                        label=_label(m) + suffix)  # fmt: skip
+                ax.plot(n, 100 * np.asarray(rate), style, marker="o", markersize=4,
+                        color=colour, label=label)  # fmt: skip
+    for style, label in (("-", "training phrasings"), ("--", "held-out phrasings")):
+        ax.plot([], [], style, color="#555555", label=label)
     ax.set_xlabel("strikes asked for (N)")
     ax.set_ylabel("success (%)")
     ax.set_ylim(-3, 103)
