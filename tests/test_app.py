@@ -938,11 +938,13 @@ def test_the_world_keeps_real_time_while_a_slow_policy_samples():
     factors = {}
     for asynchronous in (True, False):
         books = PolicyBook(availability=fake_availability, loader=slow_loader)
-        session = Session("drum", policies=books, stream_hz=0, asynchronous=asynchronous)
+        # The duck: an untrained policy's episode cannot end early there (on the drum a
+        # fourth hit can end it before the fourth replan).
+        session = Session("duck", policies=books, stream_hz=0, asynchronous=asynchronous)
         try:
             session.start()
             session.set_options(num_samples=1, compare=False)
-            session.request_run("diff_control", "hit the drum three times", np.zeros(384))
+            session.request_run("diff_control", "scoop the duck out of the water", np.zeros(384))
             session.sync()
             wait_for(lambda s=session: s.frame.replans >= 4, timeout=60, what="4 replans")
             frame = session.sync()
