@@ -486,6 +486,7 @@ def test_policy_run_draws_samples_compare_and_previous_window(duck):
     assert "Diffusion Policy (orange): end points" in panel.spread.content
     latency, late = panel.latency.value.split(" (")
     assert float(latency) > 0 and late.endswith(f"of {frame.replans} late)")
+    assert frame.asynchronous and late.startswith(f"{frame.delay_steps}-step delay, ")
     click(panel.reset)
 
 

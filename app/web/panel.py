@@ -365,7 +365,8 @@ class Panel:
         self.latency.value = (
             ""
             if frame.latency_ms is None
-            else f"{frame.latency_ms:.0f} ({frame.late_windows} of {frame.replans} late)"
+            else f"{frame.latency_ms:.0f} ({_delay(frame)}{frame.late_windows} of "
+            f"{frame.replans} late)"
         )
         rtf = "" if frame.realtime_factor is None else f", {frame.realtime_factor:.2f}x real time"
         browser = "" if frame.browser_hz is None else f", browser draws {frame.browser_hz:.1f}/s"
@@ -469,3 +470,10 @@ def spread_text(frame: Frame) -> str:
         spread = view.spread(np.asarray(samples), target, None)
         lines.append(f"- {METHOD_LABELS[method]} ({color_name(method)}): {spread.text}")
     return "\n".join(lines)
+
+
+def _delay(frame: Frame) -> str:
+    """The delay a window took to arrive ("1-step delay, "), when the world did not wait."""
+    if not frame.asynchronous or frame.delay_steps is None:
+        return ""
+    return f"{frame.delay_steps}-step delay, "
