@@ -526,13 +526,18 @@ class Episode:
                 self._gaps.append(gap)
         action = self._pending.pop(0)
         # The frame after a window's last action is the one the next replan reads.
-        self.unwrapped.render_every_step = self.render_every_step or (
-            not self._pending and self.driver.reads_image
-        )
+        render = self.render_every_step or (not self._pending and self.driver.reads_image)
+        return self._advance(action, render, replanned, gap)
+
+    def _advance(self, action, render: bool, replanned: bool, gap: float | None) -> StepEvent:
+        """Step the env with `action` (rendering its frame if `render`), apply the schedule."""
+        self.unwrapped.render_every_step = render
         self.obs, _, terminated, truncated, self.info = self.env.step(action)
+        self._fresh_frame = bool(render)
+        self._last_action = np.asarray(action)
         self.steps += 1
         self.done = bool(terminated or truncated)
-        self._apply_schedule(fresh_frame=self.unwrapped.render_every_step)
+        self._apply_schedule(fresh_frame=render)
         if self.done:
             self.unwrapped.render_every_step = True
         return self._notify(action, replanned, gap)
@@ -564,18 +569,10 @@ class Episode:
             action = window[-1]
             self._held += 1
         # Render the frame the next request reads (it is due after this step).
-        self.unwrapped.render_every_step = self.render_every_step or (
+        render = self.render_every_step or (
             driver.reads_image and self.steps + 1 >= self._next_request and self._request is None
         )
-        self.obs, _, terminated, truncated, self.info = self.env.step(action)
-        self._fresh_frame = bool(self.unwrapped.render_every_step)
-        self._last_action = np.asarray(action)
-        self.steps += 1
-        self.done = bool(terminated or truncated)
-        self._apply_schedule(fresh_frame=self.unwrapped.render_every_step)
-        if self.done:
-            self.unwrapped.render_every_step = True
-        return self._notify(action, replanned, gap)
+        return self._advance(action, render, replanned, gap)
 
     def _take_arrival(self) -> tuple[bool, float | None]:
         """If the requested window has arrived, switch to it: (replanned, execution gap)."""
