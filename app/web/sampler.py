@@ -231,10 +231,4 @@ def _stateless_executor(source):
     `last_decision`) gets an object of its own around the same networks."""
     from policy.runner import WindowExecutor
 
-    policy = source.policy
-    if hasattr(policy, "last_decision"):
-        from policy.bid import BidPolicy
-
-        if isinstance(policy, BidPolicy):
-            policy = BidPolicy(policy.strong, policy.weak, policy.options)
-    return WindowExecutor(policy, device=source.device, seed=0)
+    return WindowExecutor(source.policy.shared_copy(), device=source.device, seed=0)
