@@ -3,8 +3,9 @@
     PRESETS[("drum", "diff_control")]   # read it as it is; no override dicts
 
 The command line can override the step count, batch size and learning rate (`diffcontrol
-train --steps/--batch-size/--lr`). Diff-Control's two stages (the base as `diffusion_policy`,
-then the transition model) both use its row's optimiser settings. Why the numbers are what
+train --steps/--batch-size/--lr`; `--steps` sets both of Diff-Control's stages). Diff-Control's
+two stages (the base as `diffusion_policy`, then the transition model) both use its row's
+optimiser settings, the transition model its row's `transition_steps` where one is given. Why the numbers are what
 they are (what was tried on this machine) is in docs/architecture.md, "Training presets".
 """
 
@@ -36,6 +37,8 @@ class Preset:
         vision_width: `PolicyConfig.vision_width` (robot tasks).
         occlusion_swap: the chance a training window's frame is swapped for a recorded
             blocked frame (`policy.augment.OcclusionAugment`); 0 for none.
+        transition_steps: Diff-Control only: the steps of its stage two (the transition
+            model), if not `steps`.
     """
 
     steps: int
@@ -45,6 +48,7 @@ class Preset:
     options: Any
     vision_width: int = VISION_WIDTH
     occlusion_swap: float = 0.0
+    transition_steps: int | None = None
 
     def train_settings(self) -> dict[str, Any]:
         """steps, batch_size, lr, warmup_steps as `TrainConfig` keywords."""
@@ -71,7 +75,7 @@ PRESETS: dict[tuple[str, str], Preset] = {
     ("duck", "modattn"):            Preset(2000, 32, 3e-4, 200, ModAttnOptions(), occlusion_swap=0.1),
     ("duck", "bcz_lstm"):           Preset(2000, 32, 3e-4, 200, BCZLSTMOptions(), occlusion_swap=0.1),
     ("drum", "diffusion_policy"):   Preset(10000, 32, 1e-3, 200, _DIFFUSION),
-    ("drum", "diff_control"):       Preset(10000, 32, 1e-3, 200, _DIFF_CONTROL),
+    ("drum", "diff_control"):       Preset(10000, 32, 1e-3, 200, _DIFF_CONTROL, transition_steps=20000),
     ("drum", "image_bc"):           Preset(2000, 32, 3e-4, 200, ImageBCOptions()),
     ("drum", "modattn"):            Preset(2000, 32, 3e-4, 200, ModAttnOptions()),
     ("drum", "bcz_lstm"):           Preset(2000, 32, 3e-4, 200, BCZLSTMOptions()),

@@ -134,6 +134,9 @@ def run(args: argparse.Namespace) -> int:
         policy = DiffControlPolicy.from_base(base.cpu(), **options)
         _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
         meta = {"base_checkpoint": str(args.base or out / "base"), **data_meta}
+        stage_two = preset(args.task, args.method).transition_steps
+        if stage_two is not None and args.steps is None:  # --steps sets both stages
+            train_cfg = dataclasses.replace(train_cfg, steps=stage_two)
     else:
         policy = fit(build_policy(config))
         meta = dict(data_meta)

@@ -284,3 +284,28 @@ def test_a_kept_step_outside_the_run_is_refused():
 
     with pytest.raises(ConfigError, match="between 1 and steps=20"):
         TrainConfig(**CFG, keep_steps=(21,))
+
+
+def test_diff_controls_stage_two_takes_its_presets_own_step_count(tmp_path, monkeypatch):
+    import dataclasses
+
+    import policy.train
+    from app import cli, presets
+
+    key = ("cosine", "diff_control")
+    row = dataclasses.replace(presets.PRESETS[key], steps=5, transition_steps=7)
+    monkeypatch.setitem(presets.PRESETS, key, row)
+    seen = []
+
+    def fake_train(policy, dataset, config, out_dir, *args, **kwargs):
+        seen.append((out_dir.name, config.steps))
+        return {"step": config.steps, "loss": 0.0, "seconds": 0.0}
+
+    monkeypatch.setattr(policy.train, "train", fake_train)
+    argv = ["train", "--task", "cosine", "--method", "diff_control", "--episodes", "4",
+            "--out", str(tmp_path / "dc"), "--no-progress"]  # fmt: skip
+    assert cli.main(argv) == 0
+    assert seen == [("base", 5), ("dc", 7)]
+    seen.clear()
+    assert cli.main([*argv, "--steps", "3"]) == 0  # --steps sets both stages
+    assert seen == [("base", 3), ("dc", 3)]
