@@ -53,7 +53,8 @@ DUCK_STRATEGIES = ("left", "right")
 # h = 8, so every window a policy samples inside a pause also holds the motion that ends it
 # (a still image cannot tell how much of a pause is left). docs/scenes.md, "Duck expert".
 MAX_PAUSE = 5
-MISS_PROBABILITY = 0.2  # demonstrations whose first attempt lifts too early and comes again
+MISS_PROBABILITY = 0.2  # demonstrations whose first slide passes beside the duck
+MISS_OFFSET = (0.09, 0.11)  # how far beside the duck a near miss slides (m), beyond the rim
 MAX_ATTEMPTS = 3
 
 
@@ -61,13 +62,15 @@ class DuckExpert(_Expert):
     """Come round one side of the duck, sink the bowl, slide under it, lift, hold.
 
     Each demonstration draws, from its seed and not from the scene, the side the bowl comes
-    from: "right" turns the scoop direction 0.75-1.05 rad counter-clockwise from the line
+    from: "right" turns the scoop direction 1.25-1.5 rad counter-clockwise from the line
     robot -> duck (the bowl starts at the duck's right, seen from the robot, and slides
     towards its left), "left" clockwise. The mean of the two is not a scoop: its start point
     lies 1-4 cm from the duck instead of 11.5-13.5 cm, so the bowl sinks onto the duck.
-    It pauses 0-5 steps before sinking and after sinking, and in one demonstration in five it
-    lifts too early (a near miss), rises clear of the duck, goes back round the same side and
-    comes again; any attempt that lifts without the duck is corrected the same way.
+    It hesitates 0-5 steps above the water, lined up, before sinking, and once sunk it slides
+    without stopping. In one demonstration in five the first slide misjudges where the duck
+    is and passes 9-11 cm beside it (beyond the bowl's rim), lifts there clear of the duck,
+    goes back round the same side and comes again; any attempt that lifts without the duck is
+    corrected the same way. docs/scenes.md, "Duck expert", argues each choice.
     The bowl leads along the TCP's +x axis with the handle behind it.
 
     `strategy` forces the side ("left" / "right"; for checks), keeping every other draw.
@@ -95,10 +98,14 @@ class DuckExpert(_Expert):
         self.lift_speed = rng.uniform(0.08, 0.12)
         self.lift_height = rng.uniform(0.10, 0.15)
         self.tilt = rng.uniform(-0.05, 0.05, 2)
-        self.pauses = [int(rng.integers(0, MAX_PAUSE + 1)) for _ in range(2)]
+        self.pause = int(rng.integers(0, MAX_PAUSE + 1))  # above the water, before sinking
         self.pause_again = int(rng.integers(1, 4))  # after a miss, before coming again
-        # A near miss lifts while the bowl's centre is still 7.5-9 cm short of the duck.
-        self.miss_at = rng.uniform(0.075, 0.09) if rng.random() < MISS_PROBABILITY else 0.0
+        # A near miss is a place: the first slide aims this far to one side of the duck
+        # (metres, signed across the scoop direction; 0 = no miss).
+        missed = rng.random() < MISS_PROBABILITY
+        miss_side = float(rng.choice([-1.0, 1.0]))
+        miss_offset = rng.uniform(MISS_OFFSET[0], MISS_OFFSET[1])
+        self.lateral = miss_side * miss_offset if missed else 0.0
         self.surface = env.surface_z
         self.attempts = 1
         self.lift_xy: np.ndarray | None = None
@@ -134,22 +141,24 @@ class DuckExpert(_Expert):
             goal = np.array([*behind, self.surface + self.approach_height])
             self.target = _toward(tcp, goal, self.approach_speed * self.dt)
             if np.linalg.norm(self.target - goal) < 0.01:
-                self._pause_then("descend", self.pauses[0])
+                self._pause_then("descend", self.pause)
         elif self.phase == "descend":
             goal = np.array([*behind, self.surface - self.depth])
             self.target = _toward(tcp, goal, self.descend_speed * self.dt)
             if np.linalg.norm(self.target - goal) < 0.005:
-                self._pause_then("slide", self.pauses[1])
+                self.phase = "slide"  # sunk beside a floating duck: sweep at once
         elif self.phase == "slide":
-            goal = np.array([*(duck + 0.01 * self.u), self.surface - self.depth])
+            aim = duck + 0.01 * self.u
+            if self._missing():  # the misjudged first slide passes beside the duck
+                aim = aim + self.lateral * np.array([-self.u[1], self.u[0]])
+            goal = np.array([*aim, self.surface - self.depth])
             self.target = _toward(tcp, goal, self.slide_speed * self.dt)
-            gap = np.linalg.norm(self.target[:2] - duck)
-            if gap < 0.012 or (self.attempts == 1 and gap < self.miss_at):
+            if np.linalg.norm(self.target[:2] - aim) < 0.012:
                 self.phase = "lift"
                 self.lift_xy = self.target[:2].copy()
         elif self.phase == "lift":
             # A miss rises only clear of the duck (its head is about 5 cm above the water).
-            missed = self.attempts == 1 and self.miss_at > 0.0
+            missed = self._missing()
             height = self.approach_height + 0.01 if missed else self.lift_height
             goal = np.array([*self.lift_xy, self.surface + height])
             self.target = _toward(tcp, goal, self.lift_speed * self.dt)
@@ -160,6 +169,10 @@ class DuckExpert(_Expert):
                     self.attempts += 1
                     self._pause_then("approach", self.pause_again)
         return np.array([*self.target, self.tilt[0], self.tilt[1], self.yaw, 0.0])
+
+    def _missing(self) -> bool:
+        """Whether the current attempt is this demonstration's drawn near miss."""
+        return self.attempts == 1 and self.lateral != 0.0
 
     def _pause_then(self, phase: str, steps: int) -> None:
         if steps > 0:

@@ -30,8 +30,8 @@ its protocol: blocked from control step 20) and prints one line per episode and 
 steps with Diff-Control conditioned on the expert's own window) and counts their sides;
 `follow` moves the duck 8 cm at the reset and measures how much the first window follows
 (same noise); `fit` compares sampled windows with the recorded ones on a dataset's own
-observations; `expert-variant` runs the shipped expert and the change docs/evaluation.md proposes
-(camera off) and compares their success and sunk-phase ambiguity; `data` prints a dataset's pauses, sides, sinks, blocked frames and how
+observations; `expert` runs the shipped expert (camera off) and prints its success and sunk-phase
+ambiguity; `data` prints a dataset's pauses, sides, sinks, blocked frames and how
 ambiguous its sunk phase is (`wet_ambiguity`). `rollout --spread N` also draws N windows at
 every sunk replan (the rollout unchanged). `--json` prints one JSON
 object last. Seeds: "10000-10004" or "0,3,5".
@@ -588,86 +588,48 @@ def follow(method, seeds, n=8, checkpoint=None, denoising_steps=None) -> dict:
     }
 
 
-# ---- a proposed expert variant (camera off) ----------------------------------------------
+# ---- the shipped expert (camera off) -----------------------------------------------------
 
 
-def proposed_expert_class(offset_cm: tuple[float, float] = (7.0, 9.0)):
-    """The duck expert changed as docs/evaluation.md recommends, for measuring only (the
-    shipped expert is `scenes.experts.DuckExpert`): no pause once the bowl is under water (the
-    pause before sinking stays), and a near miss is a place instead of a moment: the first
-    slide of a demonstration drawn to miss (the same one in five) aims `offset_cm` to one side
-    of the duck and lifts at its end, instead of lifting 7.5-9 cm short on the duck's line.
-    Every other draw is the shipped expert's."""
-    from scenes.experts import DuckExpert, _toward
-
-    low, high = offset_cm
-
-    class ProposedDuckExpert(DuckExpert):
-        def _begin(self, rng, obs):
-            super()._begin(rng, obs)
-            self.pauses[1] = 0
-            side_rng = np.random.default_rng([self.env.episode_seed, 99])
-            sign = float(side_rng.choice([-1.0, 1.0]))
-            self.lateral = sign * side_rng.uniform(low, high) / 100.0 if self.miss_at else 0.0
-            self.miss_at = 0.0
-
-        def _act(self, obs, info):
-            if self.phase == "slide" and self.attempts == 1 and self.lateral:
-                env = self.env
-                duck = env.duck_pos[:2] + 0.3 * env.duck_velocity()[:2]
-                beside = duck + 0.01 * self.u + self.lateral * np.array([-self.u[1], self.u[0]])
-                goal = np.array([*beside, self.surface - self.depth])
-                self.target = _toward(self.target, goal, self.slide_speed * self.dt)
-                if np.linalg.norm(self.target[:2] - beside) < 0.012:
-                    self.phase = "lift"
-                    self.lift_xy = self.target[:2].copy()
-                    self.miss_at = 1e-9  # the lift of a miss: only clear of the duck
-                return np.array([*self.target, self.tilt[0], self.tilt[1], self.yaw, 0.0])
-            return super()._act(obs, info)
-
-    return ProposedDuckExpert
-
-
-def expert_variant(seeds, offset_cm=(7.0, 9.0)) -> dict:
-    """The shipped duck expert and `proposed_expert_class` on the same seeds, camera off:
-    success, lengths, corrected demonstrations and `wet_ambiguity` of the actions."""
+def expert_check(seeds) -> dict:
+    """The shipped duck expert (`scenes.experts.DuckExpert`) on `seeds`, camera off: success,
+    lengths, corrected demonstrations and `wet_ambiguity` of its actions (what a dataset
+    collected on these seeds would hold). Until commit 63880d9 this compared a proposed
+    change, since shipped (docs/evaluation.md, "Recommendation for the next duck retrain")."""
     import scenes
     from scenes.duck import WATER_SURFACE
     from scenes.experts import DuckExpert
 
-    out = {}
-    for name, cls in (("shipped", DuckExpert), ("proposed", proposed_expert_class(offset_cm))):
-        env = scenes.make("duck", camera=False)
-        acts, ducks, ends, lengths, wins, corrected = [], [], [], [], 0, 0
-        try:
-            for seed in seeds:
-                expert = cls(env)
-                obs, info = env.reset(seed=seed)
-                steps = 0
-                while True:
-                    action = expert(obs, info)
-                    acts.append(action)
-                    ducks.append(env.unwrapped.duck_pos.copy())
-                    obs, _, terminated, truncated, info = env.step(action)
-                    steps += 1
-                    if terminated or truncated:
-                        break
-                ends.append(len(acts))
-                lengths.append(steps)
-                wins += bool(info["success"])
-                corrected += expert.attempts > 1
-        finally:
-            env.close()
-        a, d, e = np.asarray(acts), np.asarray(ducks), np.asarray(ends)
-        out[name] = {
-            "success": wins,
-            "episodes": len(lengths),
-            "length_mean": float(np.mean(lengths)),
-            "length_max": int(max(lengths)),
-            "corrected": int(corrected),
-            **wet_ambiguity(a, d, np.r_[0, e[:-1]], e, WATER_SURFACE),
-        }
-    return out
+    env = scenes.make("duck", camera=False)
+    acts, ducks, ends, lengths, wins, corrected = [], [], [], [], 0, 0
+    try:
+        for seed in seeds:
+            expert = DuckExpert(env)
+            obs, info = env.reset(seed=seed)
+            steps = 0
+            while True:
+                action = expert(obs, info)
+                acts.append(action)
+                ducks.append(env.unwrapped.duck_pos.copy())
+                obs, _, terminated, truncated, info = env.step(action)
+                steps += 1
+                if terminated or truncated:
+                    break
+            ends.append(len(acts))
+            lengths.append(steps)
+            wins += bool(info["success"])
+            corrected += expert.attempts > 1
+    finally:
+        env.close()
+    a, d, e = np.asarray(acts), np.asarray(ducks), np.asarray(ends)
+    return {
+        "success": wins,
+        "episodes": len(lengths),
+        "length_mean": float(np.mean(lengths)),
+        "length_max": int(max(lengths)),
+        "corrected": int(corrected),
+        **wet_ambiguity(a, d, np.r_[0, e[:-1]], e, WATER_SURFACE),
+    }
 
 
 # ---- the dataset -------------------------------------------------------------------------
@@ -949,9 +911,8 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--checkpoint", default=None)
     w.add_argument("--denoising-steps", type=int, default=None)
     w.add_argument("--json", action="store_true")
-    v = sub.add_parser("expert-variant", help="the shipped expert and the proposed change")
+    v = sub.add_parser("expert", help="the shipped expert's success and sunk-phase ambiguity")
     v.add_argument("--seeds", default="0-99")
-    v.add_argument("--miss-offset-cm", default="7,9", help="low,high of the missed slide's offset")
     v.add_argument("--json", action="store_true")
     d = sub.add_parser("data", help="pauses, sides, sinks, corrections, blocked frames")
     d.add_argument("paths", nargs="+")
@@ -1024,22 +985,15 @@ def main(argv: list[str] | None = None) -> int:
                 args.method, parse_seeds(args.seeds), args.n, args.checkpoint, args.denoising_steps
             )
             print(result)
-        elif args.command == "expert-variant":
-            try:
-                low, high = (float(x) for x in args.miss_offset_cm.split(","))
-            except ValueError:
-                raise DiagnoseError("--miss-offset-cm should be two numbers: low,high.") from None
-            if not 0 < low <= high:
-                raise DiagnoseError("--miss-offset-cm should satisfy 0 < low <= high.")
-            result = expert_variant(parse_seeds(args.seeds), (low, high))
-            for name, row in result.items():
-                print(
-                    f"{name:>9}: "
-                    + ", ".join(
-                        f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                        for k, v in row.items()
-                    )
+        elif args.command == "expert":
+            result = expert_check(parse_seeds(args.seeds))
+            print(
+                "expert: "
+                + ", ".join(
+                    f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                    for k, v in result.items()
                 )
+            )
         elif args.command == "fit":
             if args.n < 1 or args.every < 1:
                 raise DiagnoseError("--n and --every should be at least 1.")

@@ -135,32 +135,7 @@ def test_window_advance_is_measured_towards_the_duck_over_the_executed_steps():
     assert dd.window_advance_cm(w[:1], np.array([0.0, 0.0]), h=8)[0] == pytest.approx(-7.0)
 
 
-def test_proposed_expert_never_pauses_under_water_and_misses_beside_the_duck():
-    import scenes
-
-    env = scenes.make("duck", camera=False)
-    cls = dd.proposed_expert_class((9.0, 11.0))
-    missed_beside = 0
-    try:
-        for seed in range(12):
-            expert = cls(env)
-            obs, info = env.reset(seed=seed)
-            prev, first_lift = None, None
-            while True:
-                action = expert(obs, info)
-                sunk = action[2] - env.unwrapped.surface_z < -dd.SUNK_M
-                if sunk and prev is not None and np.allclose(action[:3], prev[:3]):
-                    raise AssertionError(f"seed {seed}: a pause under water")
-                if expert.phase == "lift" and first_lift is None:
-                    first_lift = np.linalg.norm(action[:2] - env.unwrapped.duck_pos[:2])
-                prev = action
-                obs, _, terminated, truncated, info = env.step(action)
-                if terminated or truncated:
-                    break
-            assert info["success"], seed
-            if expert.lateral:
-                assert first_lift > 0.08, (seed, first_lift)
-                missed_beside += 1
-    finally:
-        env.close()
-    assert missed_beside >= 1  # seeds 0-11 hold at least one drawn miss
+def test_expert_check_measures_the_shipped_expert():
+    row = dd.expert_check([0, 1])
+    assert row["episodes"] == 2 and row["success"] == 2
+    assert row["sunk_frames"] > 0 and row["length_max"] >= row["length_mean"]

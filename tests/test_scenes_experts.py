@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import scenes
-from scenes.experts import MAX_PAUSE, DuckExpert
+from scenes.experts import MAX_PAUSE, MISS_OFFSET, DuckExpert
 
 
 def load_average_check():
@@ -146,6 +146,35 @@ def test_duck_expert_hesitates_briefly_and_comes_again_after_a_miss(duck):
     assert max(longest_pauses) <= MAX_PAUSE
     assert len(set(longest_pauses)) >= 3  # pauses of different lengths
     assert 1 <= sum(a > 1 for a in attempts) <= 10  # occasional corrections
+
+
+def test_duck_expert_never_pauses_under_water_and_misses_beside_the_duck(duck):
+    """Once sunk the bowl sweeps without stopping, and a drawn near miss is a slide that
+    passes beside the duck (beyond the bowl's rim), not a lift on the duck's line."""
+    surface = duck.unwrapped.surface_z
+    missed_beside = 0
+    for seed in range(12):
+        policy = DuckExpert(duck)
+        obs, info = duck.reset(seed=seed)
+        prev, first_lift = None, None
+        while True:
+            action = policy(obs, info)
+            sunk = action[2] - surface < -0.03
+            if sunk and prev is not None and np.allclose(action[:3], prev[:3]):
+                raise AssertionError(f"seed {seed}: a pause under water")
+            if policy.phase == "lift" and first_lift is None:
+                first_lift = np.linalg.norm(action[:2] - duck.unwrapped.duck_pos[:2])
+            prev = action
+            obs, _, terminated, truncated, info = duck.step(action)
+            if terminated or truncated:
+                break
+        assert info["success"], seed
+        if policy.lateral:
+            assert MISS_OFFSET[0] - 0.02 < first_lift, (seed, first_lift)
+            missed_beside += 1
+        else:
+            assert first_lift < 0.03, (seed, first_lift)
+    assert missed_beside >= 1  # seeds 0-11 hold at least one drawn miss
 
 
 def test_duck_expert_refuses_an_unknown_strategy(duck):
