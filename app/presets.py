@@ -69,8 +69,8 @@ _DIFF_CONTROL_BLIND = dataclasses.replace(_DIFF_CONTROL, blind_transition_prob=0
 PRESETS: dict[tuple[str, str], Preset] = {
     ("cosine", "diffusion_policy"): Preset(2000, 128, 1e-3, 100, _DIFFUSION, vision_width=32),
     ("cosine", "diff_control"):     Preset(2000, 128, 1e-3, 100, _DIFF_CONTROL, vision_width=32),
-    ("duck", "diffusion_policy"):   Preset(8000, 32, 1e-3, 200, _DIFFUSION, occlusion_swap=0.1),
-    ("duck", "diff_control"):       Preset(8000, 32, 1e-3, 200, _DIFF_CONTROL_BLIND, occlusion_swap=0.1),
+    ("duck", "diffusion_policy"):   Preset(16000, 32, 1e-3, 200, _DIFFUSION, occlusion_swap=0.1),
+    ("duck", "diff_control"):       Preset(16000, 32, 1e-3, 200, _DIFF_CONTROL_BLIND, occlusion_swap=0.1),
     ("duck", "image_bc"):           Preset(2000, 32, 3e-4, 200, ImageBCOptions(), occlusion_swap=0.1),
     ("duck", "modattn"):            Preset(2000, 32, 3e-4, 200, ModAttnOptions(), occlusion_swap=0.1),
     ("duck", "bcz_lstm"):           Preset(2000, 32, 3e-4, 200, BCZLSTMOptions(), occlusion_swap=0.1),

@@ -46,7 +46,7 @@ for task in $TASKS; do
   # through its run (--keep-step), shipped as diffusion_policy/early/.
   case "$task" in
     drum) COLLECT=(--counts 1,2,3,4,5 --episodes 300); KEEP=2000 ;;
-    *) COLLECT=(); KEEP=1600 ;;
+    *) COLLECT=(); KEEP=3200 ;;
   esac
   "$DC" collect --task "$task" --out "$DATA/$task.zarr" "${COLLECT[@]}"
   for method in $METHODS; do
