@@ -6,8 +6,8 @@
     python scripts/duck_diagnose.py rollout --method diff_control --seeds 10000 --trace 1 --spread 16
     python scripts/duck_diagnose.py samples --method diff_control --seeds 0-9 --n 16 --at-step 16
     python scripts/duck_diagnose.py follow --method diffusion_policy --seeds 10000-10004
-    python scripts/duck_diagnose.py fit --method diffusion_policy --data data/duck_v2.zarr --episodes 0-19
-    python scripts/duck_diagnose.py data data/duck_v2.zarr data/duck.zarr
+    python scripts/duck_diagnose.py fit --method diffusion_policy --data data/duck_v3.zarr --episodes 0-19
+    python scripts/duck_diagnose.py data data/duck_v3.zarr data/duck.zarr
 
 The scoop is read from geometry only, the same way for the expert, a policy and a dataset:
 

@@ -1,6 +1,6 @@
 """The duck dataset's scoop paths seen from above, coloured by the expert's strategy.
 
-    python scripts/duck_paths.py data/duck_v2.zarr --out duck_strategies.png
+    python scripts/duck_paths.py data/duck_v3.zarr --out duck_strategies.png
 
 Each path is the bowl centre (ee_pose x, y) of one episode, relative to where the duck was at
 the start and turned so that the line robot -> duck points up: the "left" demonstrations

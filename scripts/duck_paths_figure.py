@@ -1,7 +1,7 @@
 """The duck's multimodality (issue 11): the demonstrations' scoop paths seen from above,
 coloured by strategy, beside each method's sampled windows at one evaluation scene.
 
-    python scripts/duck_paths_figure.py [--data data/duck_v2.zarr] [--seed 0] [--samples 16]
+    python scripts/duck_paths_figure.py [--data data/duck_v3.zarr] [--seed 0] [--samples 16]
         [--out docs/results/duck_paths.png] [--checkpoints DIR]
 
 Every path is drawn in the duck's frame: the duck at the origin, the x axis from where the
@@ -156,7 +156,7 @@ def duck_paths_figure(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data", default="data/duck_v2.zarr", help="duck dataset (zarr)")
+    parser.add_argument("--data", default="data/duck_v3.zarr", help="duck dataset (zarr)")
     parser.add_argument(
         "--checkpoints",
         type=Path,
