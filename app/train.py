@@ -33,6 +33,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="diff_control only: share of the transition model's training windows shown the "
         "blocked view (default: the task's preset; 0 trains as the paper does)",
     )
+    p.add_argument(
+        "--window",
+        type=int,
+        help="windows of W actions instead of the task's (scenes/config.py): divisible by 4 and "
+        "at least the execution horizon; the checkpoint's config records it, and evaluation, "
+        "the demo and Diff-Control's stage two (--base) read it from there",
+    )
     p.add_argument("--steps", type=int, help="optimiser steps (default: the task's preset)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
@@ -60,6 +67,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
+def _with_window(config, dataset, window: int):
+    """`config` and `dataset` with windows of `window` actions (checked)."""
+    import dataclasses
+
+    if window < 4 or window % 4 or window < config.execution_horizon:
+        raise CliError(
+            f"--window should be a multiple of 4 and at least the execution horizon "
+            f"({config.execution_horizon}). Got {window}."
+        )
+    dataset.window = window  # windows are cut at batch time (policy.dataset.WindowDataset)
+    return dataclasses.replace(config, window=window), dataset
+
+
 def run(args: argparse.Namespace) -> int:
     import dataclasses
     from pathlib import Path
@@ -81,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(
             f"--data is required for task {args.task!r} (make one with `diffcontrol collect`)."
         )
+    if args.window is not None and not task(args.task).simulated:
+        raise CliError("--window applies to the robot tasks (drum, duck), not the cosine toy.")
     if args.base and args.method != "diff_control":
         raise CliError("--base only applies to --method diff_control.")
     if args.blind_transition_prob is not None and args.method != "diff_control":
@@ -97,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
     config, dataset = build_dataset(
         args.task, args.method, args.data, episodes=args.episodes, seed=args.seed
     )
+    if args.window is not None:
+        config, dataset = _with_window(config, dataset, args.window)
     # What the training windows were prepared with for a blocked camera (config.json).
     augment = dataset.augment
     data_meta = {"occlusion_augment": augment.describe() if augment is not None else None}
@@ -112,6 +136,12 @@ def run(args: argparse.Namespace) -> int:
     if args.method == "diff_control":
         if args.base:
             base = load_checkpoint(args.base, method="diffusion_policy", task=args.task)
+            if base.config.window != config.window:
+                raise CliError(
+                    f"The base at {args.base} has windows of {base.config.window} actions, this "
+                    f"run {config.window}: pass --window {base.config.window} (or train a new "
+                    "base)."
+                )
         else:
             base_cfg = config.for_method("diffusion_policy")
             base = fit(build_policy(base_cfg))

@@ -172,12 +172,23 @@ class _Norm(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if _ONNX_LAYOUT:  # x (B, C, 1, T)
-            # the same statistics: each (sample, group) row of C / G channels x T steps
-            c, t = int(self.weight.numel()), int(x.shape[-1])
-            row = (c // self.groups) * t
-            y = F.layer_norm(x.reshape(-1, row), (row,), eps=self.eps).reshape(-1, c, 1, t)
-            return y * self.weight[:, None, None] + self.bias[:, None, None]
+            # The same statistics: each (sample, group) row of C / G channels x T steps, as one
+            # LayerNormalization over (B, G, row); the affine is applied to those rows with
+            # (G, row) tables, which onnxruntime runs faster than a per-channel broadcast over
+            # (B, C, 1, T) (docs/bench.md).
+            c, g, t = int(self.weight.numel()), self.groups, int(x.shape[-1])
+            row = (c // g) * t
+            y = F.layer_norm(x.reshape(-1, g, row), (row,), eps=self.eps)
+            scale, shift = (_rows(v, g, t) for v in (self.weight, self.bias))
+            return (y * scale + shift).reshape(-1, c, 1, t)
         return F.group_norm(x, self.groups, self.weight, self.bias, self.eps)
+
+
+def _rows(per_channel: torch.Tensor, groups: int, t: int) -> torch.Tensor:
+    """(C,) -> (G, C / G * T): each channel's value repeated over the T steps of its group's
+    row; made from plain numbers, so a trace records it as one constant."""
+    rows = per_channel.detach().reshape(groups, -1, 1).expand(-1, -1, t).reshape(groups, -1)
+    return torch.tensor(rows.tolist(), dtype=torch.float32)
 
 
 class _ConvBlock(nn.Module):
@@ -189,7 +200,23 @@ class _ConvBlock(nn.Module):
         self.norm = _Norm([b.block[1] for b in blocks])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.mish(self.norm(self.conv(x)))
+        return _mish(self.norm(self.conv(x)))
+
+
+def _mish(x: torch.Tensor) -> torch.Tensor:
+    """Mish, x tanh(softplus(x)); in an exported graph written with a sigmoid.
+
+    onnxruntime's Softplus is a scalar loop, slower than the six vectorised operators that
+    replace it (measured in docs/bench.md). With s = sigmoid(x) and p = s (2 - s) =
+    1 - (1 - s)^2, tanh(softplus(x)) = p / (2 - p) exactly; every operand stays in [0, 2], so
+    nothing overflows (within 2.1e-6 of float64 Mish for |x| <= 30, against 0.7e-6 for torch's
+    float32 Mish). Eager torch keeps F.mish.
+    """
+    if not _ONNX_LAYOUT:
+        return F.mish(x)
+    s = torch.sigmoid(x)
+    p = s * (2.0 - s)
+    return x * p / (2.0 - p)
 
 
 class _ResBlock(nn.Module):
@@ -463,7 +490,7 @@ BACKENDS = ("auto", "onnxruntime", "torch")
 #: network saves is a small part of the time (docs/bench.md).
 EAGER_FROM_WINDOWS = 32
 #: bumped when the exported graphs change, so stale cached ones are not reused.
-_GRAPH_VERSION = "3"
+_GRAPH_VERSION = "4"
 _warned: set[str] = set()
 
 

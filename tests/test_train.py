@@ -309,3 +309,40 @@ def test_diff_controls_stage_two_takes_its_presets_own_step_count(tmp_path, monk
     seen.clear()
     assert cli.main([*argv, "--steps", "3"]) == 0  # --steps sets both stages
     assert seen == [("base", 3), ("dc", 3)]
+
+
+def test_train_window_sets_the_checkpoints_window_and_a_mismatched_base_is_refused(
+    tmp_path, capsys
+):
+    from app import cli
+
+    data = str(tmp_path / "drum.zarr")
+    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
+    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
+    base = tmp_path / "dp24"
+    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    assert (
+        cli.main([*train, "--method", "diffusion_policy", "--window", "24", "--out", str(base)])
+        == 0
+    )
+    policy = load_checkpoint(base)
+    assert policy.config.window == 24
+    obs = {
+        "state": torch.zeros(1, policy.config.state_dim),
+        "image": torch.zeros(1, 3, 32, 32),
+        "lang": torch.zeros(1, policy.config.lang_dim),
+    }
+    assert policy.sample(obs, 1).shape[2] == 24
+    capsys.readouterr()
+    # a transition model on that base needs the base's window
+    code = cli.main(
+        [*train, "--method", "diff_control", "--base", str(base), "--out", str(tmp_path / "dc")]
+    )
+    assert code == 2
+    assert "--window 24" in capsys.readouterr().err
+    assert (
+        cli.main(
+            [*train, "--method", "diffusion_policy", "--window", "10", "--out", str(tmp_path / "x")]
+        )
+        == 2
+    )
