@@ -37,8 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--window",
         type=int,
         help="windows of W actions instead of the task's (scenes/config.py): divisible by 4 and "
-        "at least the execution horizon; the checkpoint's config records it, and evaluation, "
-        "the demo and Diff-Control's stage two (--base) read it from there",
+        "at least the execution horizon; the checkpoint's config records it, and evaluation "
+        "and the demo read it from there (Diff-Control on a --base needs the base's W)",
     )
     p.add_argument("--steps", type=int, help="optimiser steps (default: the task's preset)")
     p.add_argument("--batch-size", type=int)
