@@ -443,38 +443,51 @@ class LeanEncoder(nn.Module):
         return torch.cat(parts, dim=-1)
 
 
+def export_graph(module: nn.Module, args: tuple, names: list[str], target) -> None:
+    """Export `module` called on `args` to ONNX (a path or a file object) in the fast path's
+    layout (`_onnx_layout`), its inputs named `names`, every input of rank > 1 with a dynamic
+    batch dimension, its output named "out"."""
+    with warnings.catch_warnings(), _onnx_layout():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            args,
+            target,
+            input_names=names,
+            output_names=["out"],
+            dynamic_axes={n: {0: "batch"} for n, a in zip(names, args, strict=True) if a.ndim > 1},
+            opset_version=17,
+            dynamo=False,
+        )
+
+
+def ort_session(model, threads: int):
+    """An onnxruntime CPU session of `model` (a path or serialized bytes) as the fast path runs
+    its graphs: `threads` intra-op threads, sequential, worker threads that never spin."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    # Spinning worker threads are what collapses latency when other jobs share the cores.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.log_severity_level = 3
+    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+
+
 class _OrtModule:
     """A module exported once to ONNX (cached on disk) and run by onnxruntime."""
 
     def __init__(self, module: nn.Module, args: tuple, names: list[str], path: Path, threads: int):
-        import onnxruntime as ort
+        import onnxruntime  # noqa: F401 - fail before exporting anything when it is missing
 
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp")
-            with warnings.catch_warnings(), _onnx_layout():
-                warnings.simplefilter("ignore")
-                torch.onnx.export(
-                    module,
-                    args,
-                    str(tmp),
-                    input_names=names,
-                    output_names=["out"],
-                    dynamic_axes={
-                        n: {0: "batch"} for n, a in zip(names, args, strict=True) if a.ndim > 1
-                    },
-                    opset_version=17,
-                    dynamo=False,
-                )
+            export_graph(module, args, names, str(tmp))
             os.replace(tmp, path)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        # Spinning worker threads are what collapses latency when other jobs share the cores.
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        options.log_severity_level = 3
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.session = ort_session(str(path), threads)
         self.inputs = {i.name for i in self.session.get_inputs()}
         self.names = names
 

@@ -17,7 +17,6 @@ import collections
 import io
 import sys
 import time
-import warnings
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -57,20 +56,7 @@ def export(step, args, names, mish: str, norm: str):
         )
     buf = io.BytesIO()
     try:
-        with warnings.catch_warnings(), fast._onnx_layout():
-            warnings.simplefilter("ignore")
-            torch.onnx.export(
-                step,
-                args,
-                buf,
-                input_names=names,
-                output_names=["out"],
-                dynamic_axes={
-                    n: {0: "batch"} for n, a in zip(names, args, strict=True) if a.ndim > 1
-                },
-                opset_version=17,
-                dynamo=False,
-            )
+        fast.export_graph(step, args, names, buf)
     finally:
         fast._mish, fast._Norm.forward = saved
     return onnx.load_from_string(buf.getvalue())
@@ -83,8 +69,6 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=30, help="rounds of interleaved timing")
     p.add_argument("--calls", type=int, default=50, help="calls per form per round")
     args = p.parse_args(argv)
-    import onnxruntime as ort
-
     from app.checkpoints import load_policy
     from policy import fast
 
@@ -116,13 +100,7 @@ def main(argv=None) -> int:
     sessions = {}
     for label, (mish, norm) in FORMS.items():
         model = export(step, tuple(example), names, mish, norm)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = options.inter_op_num_threads = 1
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        options.log_severity_level = 3
-        sessions[label] = ort.InferenceSession(
-            model.SerializeToString(), options, providers=["CPUExecutionProvider"]
-        )
+        sessions[label] = fast.ort_session(model.SerializeToString(), threads=1)
         kinds = collections.Counter(n.op_type for n in model.graph.node if n.op_type != "Constant")
         print(f"{label}: {sum(kinds.values())} operators exported ({dict(kinds.most_common(6))})")
     outs = {k: s.run(None, feed)[0] for k, s in sessions.items()}
