@@ -206,8 +206,8 @@ class _ConvBlock(nn.Module):
 def _mish(x: torch.Tensor) -> torch.Tensor:
     """Mish, x tanh(softplus(x)); in an exported graph written with a sigmoid.
 
-    onnxruntime's Softplus is a scalar loop, slower than the six vectorised operators that
-    replace it (measured in docs/bench.md). With s = sigmoid(x) and p = s (2 - s) =
+    onnxruntime's Softplus is slower on these tensors than the six operators that replace it
+    (scripts/bench_graph_forms.py, docs/bench.md). With s = sigmoid(x) and p = s (2 - s) =
     1 - (1 - s)^2, tanh(softplus(x)) = p / (2 - p) exactly; every operand stays in [0, 2], so
     nothing overflows (within 2.1e-6 of float64 Mish for |x| <= 30, against 0.7e-6 for torch's
     float32 Mish). Eager torch keeps F.mish.
