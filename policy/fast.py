@@ -401,6 +401,22 @@ class LeanDenoiser(nn.Module):
         return (out[:, :, 0, :] if two_d else out).transpose(1, 2)
 
 
+def step_inputs(net: LeanDenoiser, batch: int = 2) -> tuple[tuple, list[str]]:
+    """Zero example inputs of a `LeanStep` of `net` and their graph names, for export: x, film,
+    coef, noise, and control when `net` is Diff-Control's."""
+    b, w, a = batch, net.window, net.action_dim
+    args = (
+        torch.zeros(b, w, a),
+        torch.zeros(b, net.film_size),
+        torch.zeros(6),
+        torch.zeros(b, w, a),
+    )
+    names = ["x", "film", "coef", "noise"]
+    if net.prev_encoder is not None:
+        args, names = (*args, torch.zeros(b, a, w)), [*names, "control"]
+    return args, names
+
+
 class LeanStep(nn.Module):
     """One denoising step, network and scheduler update: what a backend runs S times."""
 
@@ -611,16 +627,7 @@ class FastSampler:
         step = LeanStep(net).eval()
         if self.backend == "torch":
             return step
-        b, w, a = 2, net.window, net.action_dim
-        args = (
-            torch.zeros(b, w, a),
-            torch.zeros(b, net.film_size),
-            torch.zeros(6),
-            torch.zeros(b, w, a),
-        )
-        names = ["x", "film", "coef", "noise"]
-        if net.prev_encoder is not None:
-            args, names = (*args, torch.zeros(b, a, w)), [*names, "control"]
+        args, names = step_inputs(net)
         return _OrtModule(
             step, args, names, _graph_path(self.cache_dir, self.policy, step, part), self.threads
         )

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import collections
 import io
+import os
 import sys
 import time
 from pathlib import Path
@@ -78,16 +79,7 @@ def main(argv=None) -> int:
     transition = policy.transition if args.method == "diff_control" else None
     net = fast.LeanDenoiser(policy.unet, w, a, transition, stack=True).eval()
     step = fast.LeanStep(net).eval()
-    example = [
-        torch.zeros(2, w, a),
-        torch.zeros(2, net.film_size),
-        torch.zeros(6),
-        torch.zeros(2, w, a),
-    ]
-    names = ["x", "film", "coef", "noise"]
-    if transition is not None:
-        example.append(torch.zeros(2, a, w))
-        names.append("control")
+    example, names = fast.step_inputs(net)
     g = torch.Generator().manual_seed(0)
     feed = {
         "x": torch.randn(1, w, a, generator=g).numpy(),
@@ -99,7 +91,7 @@ def main(argv=None) -> int:
     feed = {k: feed[k] for k in names}
     sessions = {}
     for label, (mish, norm) in FORMS.items():
-        model = export(step, tuple(example), names, mish, norm)
+        model = export(step, example, names, mish, norm)
         sessions[label] = fast.ort_session(model.SerializeToString(), threads=1)
         kinds = collections.Counter(n.op_type for n in model.graph.node if n.op_type != "Constant")
         print(f"{label}: {sum(kinds.values())} operators exported ({dict(kinds.most_common(6))})")
@@ -114,8 +106,6 @@ def main(argv=None) -> int:
             for _ in range(args.calls):
                 s.run(None, feed)
             times[label].append((time.perf_counter() - t) / args.calls * 1e3)
-    import os
-
     print(
         f"\n{args.task} {args.method}, one step, batch 1, 1 thread, load {os.getloadavg()[0]:.2f}"
     )
