@@ -5,7 +5,10 @@ applies each GroupNorm's affine to its (B, G, row) rows; version 3 used ONNX's S
 per-channel broadcast over (B, C, 1, T). This script exports the shipped checkpoint's step in
 each form (the old ones by swapping the two functions back while exporting), checks that they
 compute the same step, and times them in one process, call by call in turn, so that a change
-of load hits every form alike (docs/bench.md has the figures).
+of load hits every form alike (docs/bench.md has the figures). One more row, timing only,
+leaves Mish and GroupNorm out (not the same function): what the rest of a step costs. For the
+shipped form it also prints the operators left after onnxruntime's optimiser and the weight
+bytes a step reads.
 
     python scripts/bench_graph_forms.py --task duck --method diff_control
 """
@@ -31,6 +34,9 @@ FORMS = {
     "sigmoid Mish, per-channel affine": ("sigmoid", "channels"),
     "v4: sigmoid Mish, row affine (shipped)": ("sigmoid", "rows"),
 }
+#: timing only: the step without Mish and GroupNorm
+ABLATION = "without Mish and GroupNorm (timing only)"
+SHIPPED = "v4: sigmoid Mish, row affine (shipped)"
 
 
 def _channel_affine(self, x):
@@ -49,6 +55,10 @@ def export(step, args, names, mish: str, norm: str):
     saved = fast._mish, fast._Norm.forward
     if mish == "softplus":
         fast._mish = F.mish
+    if mish == "none":
+        fast._mish = lambda x: x
+    if norm == "none":
+        fast._Norm.forward = lambda self, x: x
     if norm == "channels":
         fast._Norm.forward = lambda self, x: (
             _channel_affine(self, x)
@@ -61,6 +71,29 @@ def export(step, args, names, mish: str, norm: str):
     finally:
         fast._mish, fast._Norm.forward = saved
     return onnx.load_from_string(buf.getvalue())
+
+
+def optimised(model, step) -> None:
+    """Print what onnxruntime's optimiser leaves of the shipped step, and its weight bytes."""
+    import tempfile
+
+    import onnx
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory() as tmp:
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1
+        options.log_severity_level = 3
+        options.optimized_model_filepath = str(Path(tmp) / "optimised.onnx")
+        ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+        kinds = collections.Counter(
+            n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node
+        )
+    weights = sum(t.numel() * t.element_size() for t in step.parameters())
+    print(
+        f"  after onnxruntime's optimiser: {sum(kinds.values())} operators "
+        f"({dict(kinds.most_common(8))}); weights {weights / 1e6:.1f} MB"
+    )
 
 
 def main(argv=None) -> int:
@@ -90,12 +123,14 @@ def main(argv=None) -> int:
     }
     feed = {k: feed[k] for k in names}
     sessions = {}
-    for label, (mish, norm) in FORMS.items():
+    for label, (mish, norm) in {**FORMS, ABLATION: ("none", "none")}.items():
         model = export(step, example, names, mish, norm)
         sessions[label] = fast.ort_session(model.SerializeToString(), threads=1)
         kinds = collections.Counter(n.op_type for n in model.graph.node if n.op_type != "Constant")
         print(f"{label}: {sum(kinds.values())} operators exported ({dict(kinds.most_common(6))})")
-    outs = {k: s.run(None, feed)[0] for k, s in sessions.items()}
+        if label == SHIPPED:
+            optimised(model, step)
+    outs = {k: s.run(None, feed)[0] for k, s in sessions.items() if k != ABLATION}
     first = next(iter(outs.values()))
     for label, out in outs.items():
         print(f"{label}: max |difference| to the first form {np.abs(out - first).max():.2e}")
@@ -109,7 +144,7 @@ def main(argv=None) -> int:
     print(
         f"\n{args.task} {args.method}, one step, batch 1, 1 thread, load {os.getloadavg()[0]:.2f}"
     )
-    for label in FORMS:
+    for label in [*FORMS, ABLATION]:
         print(
             f"  {label:42s} {np.median(times[label]):.3f} ms/step (min {np.min(times[label]):.3f})"
         )
