@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import subprocess
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -318,6 +319,8 @@ class LeanDenoiser(nn.Module):
         weights = [blk.film_weights() for blk in self.blocks]
         self.register_buffer("film_weight", torch.cat([w for w, _ in weights]))
         self.register_buffer("film_bias", torch.cat([b for _, b in weights]))
+        #: the steps' part of `film_table`, per schedule (its timesteps)
+        self._step_rows: dict[tuple, torch.Tensor] = {}
         self.requires_grad_(False)
 
     @staticmethod
@@ -342,13 +345,21 @@ class LeanDenoiser(nn.Module):
 
     @torch.no_grad()
     def film_table(self, timesteps: torch.Tensor, obs_feature: torch.Tensor) -> torch.Tensor:
-        """(S,) steps and (B, obs_dim) features -> (S, B, film_size) FiLM rows of every block."""
-        s, b = timesteps.shape[0], obs_feature.shape[0]
-        steps = self.step_encoder(timesteps.repeat_interleave(b))
-        cond = torch.cat([steps, obs_feature.repeat(s, 1)], dim=-1)
-        # Every block's FiLM linear reads mish(cond): one matrix product for all of them.
-        rows = F.linear(F.mish(cond), self.film_weight, self.film_bias)
-        return rows.reshape(s, b, self.film_size)
+        """(S,) steps and (B, obs_dim) features -> (S, B, film_size) FiLM rows of every block.
+
+        Every block's FiLM linear reads mish(cond), cond = [step embedding, features], so
+        all of them are one matrix product, and it splits into a part of the steps alone
+        (computed once per schedule and kept) plus one of the features (once per window).
+        """
+        d = int(self.step_encoder[-1].out_features)
+        key = tuple(timesteps.tolist())
+        steps = self._step_rows.get(key)
+        if steps is None:
+            emb = F.mish(self.step_encoder(timesteps))
+            steps = F.linear(emb, self.film_weight[:, :d], self.film_bias)
+            self._step_rows[key] = steps
+        obs = F.linear(F.mish(obs_feature), self.film_weight[:, d:])
+        return steps[:, None, :] + obs[None, :, :]
 
     @torch.no_grad()
     def control_input(self, prev_norm: torch.Tensor) -> torch.Tensor:
@@ -513,7 +524,7 @@ class _OrtModule:
         return torch.from_numpy(self.session.run(None, feed)[0])
 
 
-BACKENDS = ("auto", "onnxruntime", "torch")
+BACKENDS = ("auto", "native", "onnxruntime", "torch")
 #: From this many windows per call the policy's own `sample` is used: at batch 32 torch's
 #: convolutions beat onnxruntime's and the per-operator overhead that the restructured
 #: network saves is a small part of the time (docs/bench.md).
@@ -535,6 +546,27 @@ def onnxruntime_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+def _auto_backend(cache_dir) -> str:
+    """What backend="auto" runs: "native" (the step compiled from C, policy/native.py) where
+    a C compiler builds it, else "onnxruntime" when installed, else "torch"; a fallback is
+    said once, with its reason."""
+    from policy.native import load_library
+
+    try:
+        load_library(Path(cache_dir) if cache_dir is not None else default_cache_dir())
+        return "native"
+    except (ConfigError, OSError, subprocess.SubprocessError) as exc:
+        reason = f"the native step is unavailable ({exc})"
+    if onnxruntime_available():
+        _say_once(f"{reason}: the fast path runs its steps in onnxruntime.")
+        return "onnxruntime"
+    _say_once(
+        f"{reason} and onnxruntime is not installed: the fast path runs its network in eager "
+        "torch (pip install onnxruntime, or install a C compiler, for a faster backend)."
+    )
+    return "torch"
 
 
 def default_cache_dir() -> Path:
@@ -592,12 +624,7 @@ class FastSampler:
                 f"Unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}."
             )
         if backend == "auto":
-            backend = "onnxruntime" if onnxruntime_available() else "torch"
-            if backend == "torch":
-                _say_once(
-                    "onnxruntime is not installed: the fast path runs its network in eager "
-                    "torch (pip install onnxruntime for the faster backend)."
-                )
+            backend = _auto_backend(cache_dir)
         elif backend == "onnxruntime" and not onnxruntime_available():
             raise ConfigError("backend='onnxruntime' needs the onnxruntime package installed.")
         self.policy = policy.eval()
@@ -612,7 +639,7 @@ class FastSampler:
         self.base = LeanDenoiser(policy.unet, w, a).eval()
         # Stacked (grouped convolutions) has fewer operators, which is what onnxruntime's time
         # follows; eager torch's grouped Conv1d is slower than two plain ones (docs/bench.md).
-        stack = backend == "onnxruntime"
+        stack = backend == "onnxruntime"  # the native step runs the copy after the base
         self.full = (
             LeanDenoiser(policy.unet, w, a, transition, stack=stack).eval() if transition else None
         )
@@ -627,13 +654,18 @@ class FastSampler:
         step = LeanStep(net).eval()
         if self.backend == "torch":
             return step
+        if self.backend == "native":
+            from policy.native import NativeStep
+
+            return NativeStep(net, self.cache_dir)
         args, names = step_inputs(net)
         return _OrtModule(
             step, args, names, _graph_path(self.cache_dir, self.policy, step, part), self.threads
         )
 
     def _backend_encoder(self):
-        if self.backend == "torch":
+        # The native backend runs the steps only; its encoder is onnxruntime's when installed.
+        if self.backend == "torch" or (self.backend == "native" and not onnxruntime_available()):
             return self.encoder
         cfg = self.policy.config
         b = 2

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import policy.fast as fast
+import policy.native as native
 from app.checkpoints import checkpoint_dir
 from policy.checkpoint import load_checkpoint
 from policy.diff_control import DiffControlPolicy
@@ -21,6 +22,8 @@ from tests.policy_helpers import tiny_policy
 # Raw action units of the duck task are metres and radians; 1e-4 is far below any effect.
 ATOL = 1e-4
 BACKENDS = ["onnxruntime", "torch"] if fast.onnxruntime_available() else ["torch"]
+if native.compiler() is not None:
+    BACKENDS.insert(0, "native")
 
 
 @pytest.fixture(scope="module")
@@ -130,6 +133,8 @@ def test_without_onnxruntime_the_fast_path_says_so_once_and_still_matches(
     monkeypatch, cache, shipped
 ):
     monkeypatch.setattr(fast, "onnxruntime_available", lambda: False)
+    monkeypatch.setattr(native, "compiler", lambda: None)
+    monkeypatch.setattr(native, "_library", None)
     monkeypatch.setattr(fast, "_warned", set())
     policy = tiny_policy(seed=1)
     with pytest.warns(RuntimeWarning, match="onnxruntime is not installed") as record:
@@ -138,7 +143,8 @@ def test_without_onnxruntime_the_fast_path_says_so_once_and_still_matches(
     assert len(record) == 1
     assert fast.sampler_backend(first) == "torch"
     obs = {"state": torch.tensor([[0.4]])}
-    torch.testing.assert_close(seeded(first, obs, 3), seeded(policy, obs, 3), atol=1e-6, rtol=0)
+    # float rounding only: the FiLM rows are summed as (steps' part) + (features' part)
+    torch.testing.assert_close(seeded(first, obs, 3), seeded(policy, obs, 3), atol=1e-5, rtol=0)
     baseline = shipped["image_bc"]
     with pytest.warns(RuntimeWarning, match="running it eager") as record:
         got = fast.make_fast(baseline, cache_dir=cache)
@@ -185,7 +191,7 @@ def test_executor_fast_and_asynchronous_give_the_eager_episode(shipped, monkeypa
     }
     eager = WindowExecutor(policy, seed=3)
     quick = WindowExecutor(policy, seed=3, fast=True)
-    assert fast.sampler_backend(quick.sampler) in ("onnxruntime", "torch")
+    assert fast.sampler_backend(quick.sampler) in ("native", "onnxruntime", "torch")
     async_ex = WindowExecutor(policy, seed=3, sampler=quick.sampler)  # shares the fast path
     for _ in range(3):
         want = eager.plan(obs, num_samples=2)
@@ -240,3 +246,87 @@ def test_fast_sampler_refuses_what_sample_refuses(shipped, cache):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         quick.sample(obs)  # no warning on the normal path
+
+
+# ---- the native step (policy/native.py, policy/native_step.c) ---------------------------
+
+needs_cc = pytest.mark.skipif(native.compiler() is None, reason="needs a C compiler")
+
+
+@needs_cc
+@pytest.mark.parametrize(
+    "method,film_scale,a", [("diffusion_policy", True, 1), ("diff_control", False, 3)]
+)
+def test_native_step_is_the_lean_step(tmp_path, method, film_scale, a):
+    """One step, random inputs at batch 3, against the restructured network in torch: both
+    FiLM forms, a previous window, an action size that is not a multiple of 8."""
+    options = {"unet": {**TINY, "film_scale": film_scale}}
+    base = tiny_policy(seed=5, action_dim=a, method_options=options)
+    policy = DiffControlPolicy.from_base(base) if method == "diff_control" else base
+    if method == "diff_control":  # zero convolutions that are not zero, so the copy counts
+        with torch.no_grad():
+            for p in policy.transition.parameters():
+                p.add_(0.05 * torch.randn_like(p))
+    transition = getattr(policy, "transition", None)
+    net = fast.LeanDenoiser(policy.unet, 8, a, transition, stack=False).eval()
+    step = native.NativeStep(net, tmp_path)
+    g = torch.Generator().manual_seed(0)
+    args = [
+        torch.randn(3, 8, a, generator=g),
+        torch.randn(3, net.film_size, generator=g),
+        torch.tensor([1.3, 0.4, 0.8, 0.1, 0.2, 0.05]),
+        torch.randn(3, 8, a, generator=g),
+    ]
+    if transition is not None:
+        args.append(torch.randn(3, a, 8, generator=g))
+    want = fast.LeanStep(net)(*args)
+    got = step(*args)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+    # each sample is its own: the batch's first sample alone gives the same row
+    alone = step(*(t[:1] if t.ndim > 1 else t for t in args))
+    torch.testing.assert_close(alone, got[:1], atol=1e-6, rtol=0)
+
+
+TINY = {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 8, "step_embed_dim": 16}
+
+
+@needs_cc
+def test_native_step_refuses_wrong_inputs(tmp_path):
+    policy = tiny_policy(seed=6)
+    step = native.NativeStep(fast.LeanDenoiser(policy.unet, 8, 1).eval(), tmp_path)
+    film = torch.zeros(2, step.film_size)
+    with pytest.raises(ConfigError, match="expected x"):
+        step(torch.zeros(2, 9, 1), film, torch.zeros(6), torch.zeros(2, 9, 1))
+    with pytest.raises(ConfigError, match="expected x"):
+        step(torch.zeros(2, 8, 1), film[:, :-1], torch.zeros(6), torch.zeros(2, 8, 1))
+    stacked = fast.LeanDenoiser(
+        policy.unet, 8, 1, DiffControlPolicy.from_base(policy).transition, stack=True
+    )
+    with pytest.raises(ConfigError, match="unstacked"):
+        native.NativeStep(stacked, tmp_path)
+
+
+def test_without_a_compiler_auto_says_so_once_and_uses_onnxruntime(monkeypatch, tmp_path):
+    if not fast.onnxruntime_available():
+        pytest.skip("needs onnxruntime")
+    monkeypatch.setattr(native, "compiler", lambda: None)
+    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setattr(fast, "_warned", set())
+    policy = tiny_policy(seed=1)
+    with pytest.warns(RuntimeWarning, match="native step is unavailable.*C compiler") as record:
+        first = fast.make_fast(policy, cache_dir=tmp_path)
+        fast.make_fast(policy, cache_dir=tmp_path)
+    assert len(record) == 1 and fast.sampler_backend(first) == "onnxruntime"
+
+
+@needs_cc
+def test_a_failing_build_is_a_clear_error_and_auto_falls_back(monkeypatch, tmp_path):
+    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setattr(native, "compiler", lambda: "/bin/false")
+    with pytest.raises(ConfigError, match="building native_step.c failed"):
+        native.load_library(tmp_path)
+    assert not list(tmp_path.glob("*.so"))  # nothing half-built is left to be loaded later
+    monkeypatch.setattr(fast, "_warned", set())
+    with pytest.warns(RuntimeWarning, match="native step is unavailable"):
+        got = fast.make_fast(tiny_policy(seed=1), cache_dir=tmp_path)
+    assert fast.sampler_backend(got) in ("onnxruntime", "torch")
