@@ -17,6 +17,8 @@ Actions in and out are in raw units; normalisation to [-1, 1] happens inside the
 
 from __future__ import annotations
 
+import math
+
 from abc import ABC, abstractmethod
 from collections.abc import Iterable
 
@@ -170,6 +172,15 @@ def _expect(batch: dict[str, torch.Tensor], key: str, tail: tuple[int, ...]) -> 
         raise ConfigError(
             f"{key!r} should have shape (B, {', '.join(map(str, tail))}). Got {shape}."
         )
-    if not torch.isfinite(batch[key]).all():
+    if not all_finite(batch[key]):
         raise ConfigError(f"{key!r} contains NaN or infinite values.")
     return shape[0]
+
+
+def all_finite(x: torch.Tensor) -> bool:
+    """Whether `x` has no NaN or infinity. Its sum is finite when every entry is (a NaN or
+    infinity carries through the sum), which costs a fraction of an elementwise test; only a
+    sum that overflows or is not finite is checked entry by entry."""
+    if not x.is_floating_point():
+        return True
+    return math.isfinite(x.sum().item()) or bool(torch.isfinite(x).all())

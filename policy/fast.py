@@ -321,6 +321,7 @@ class LeanDenoiser(nn.Module):
         self.register_buffer("film_bias", torch.cat([b for _, b in weights]))
         #: the steps' part of `film_table`, per schedule (its timesteps)
         self._step_rows: dict[tuple, torch.Tensor] = {}
+        self._obs_weight: torch.Tensor | None = None
         self.requires_grad_(False)
 
     @staticmethod
@@ -358,7 +359,9 @@ class LeanDenoiser(nn.Module):
             emb = F.mish(self.step_encoder(timesteps))
             steps = F.linear(emb, self.film_weight[:, :d], self.film_bias)
             self._step_rows[key] = steps
-        obs = F.linear(F.mish(obs_feature), self.film_weight[:, d:])
+        if self._obs_weight is None:  # contiguous, so the product takes torch's fast path
+            self._obs_weight = self.film_weight[:, d:].contiguous()
+        obs = F.linear(F.mish(obs_feature), self._obs_weight)
         return steps[:, None, :] + obs[None, :, :]
 
     @torch.no_grad()
@@ -697,8 +700,11 @@ class FastSampler:
     @torch.no_grad()
     def encode_obs(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, obs_dim) features, as `DiffusionPolicy.encode_obs`."""
+        return self._encode(obs, self.policy.check_batch(obs, need_action=False))
+
+    def _encode(self, obs: dict[str, torch.Tensor], b: int) -> torch.Tensor:
+        """`encode_obs` of a batch whose shapes `check_batch` has passed (B = b)."""
         policy, cfg = self.policy, self.policy.config
-        b = policy.check_batch(obs, need_action=False)
         if cfg.image_size is not None:
             policy.obs_encoder.vision._check(obs["image"], None)
         empty = torch.zeros(b, 0)
@@ -730,16 +736,17 @@ class FastSampler:
             raise ConfigError(
                 f"Denoising steps should be between 1 and {opts.num_train_timesteps}. Got {steps}."
             )
-        if policy.check_batch(obs, need_action=False) * num_samples >= EAGER_FROM_WINDOWS:
+        b = policy.check_batch(obs, need_action=False)
+        if b * num_samples >= EAGER_FROM_WINDOWS:
             return policy.sample(obs, num_samples, prev_action, generator, steps, sampler)
-        feature = self.encode_obs(obs)
-        b = feature.shape[0]
+        feature = self._encode(obs, b)
         net, run, control = self.base, self._run_base, None
         if prev_action is not None and self.full is not None:
             policy.check_prev_action(prev_action, b)
             net, run = self.full, self._run_full
             prev_norm = policy.action_normalizer.normalize(prev_action.float())
-            control = net.control_input(prev_norm).repeat_interleave(num_samples, 0).contiguous()
+            encode = getattr(run, "control_input", net.control_input)  # the native step's own
+            control = encode(prev_norm).repeat_interleave(num_samples, 0).contiguous()
         table = self.table(sampler, steps)
         films = net.film_table(table.timesteps, feature).repeat_interleave(num_samples, 1)
         shape = (b * num_samples, cfg.window, cfg.action_dim)

@@ -34,8 +34,8 @@ SOURCE = Path(__file__).with_name("native_step.c")
 #: -ffp-contract=fast: multiply-adds as FMA instructions (ISO C mode turns that off).
 CFLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-std=c11", "-fPIC", "-shared"]
 _FIELDS = 16
-_LOAD, _CONV, _NORM, _ADD, _CONCAT, _UPDATE = range(6)
-_TRANSPOSED, _FILM_SCALE, _FILM_BIAS = 1, 2, 4
+_LOAD, _CONV, _NORM, _ADD, _CONCAT, _UPDATE, _STORE = range(7)
+_TRANSPOSED, _FILM_SCALE, _FILM_BIAS, _HALF = 1, 2, 4, 8
 _lock = threading.Lock()
 _library: ctypes.CDLL | None = None
 
@@ -96,6 +96,8 @@ def load_library(cache_dir: Path) -> ctypes.CDLL:
         i = ctypes.c_int
         lib.dc_step.argtypes = [p, i, p, p, p, p, p, i, i, i, p, p, i, p, p, p, p]
         lib.dc_step.restype = i
+        lib.dc_half_weights.argtypes = []
+        lib.dc_half_weights.restype = i
         _library = lib
         return lib
 
@@ -108,7 +110,11 @@ class _Program:
     """Operations, buffers and weights of one step, built by walking a `LeanDenoiser` in the
     order of its `forward` (the unstacked form: base, then the copy, then the merges)."""
 
-    def __init__(self) -> None:
+    def __init__(self, half: bool) -> None:
+        #: store a convolution's weights as float16 where that is exact (the shipped
+        #: checkpoints are saved in float16) and the library reads them (F16C)
+        self.half = half
+        self.half_convs = 0
         self.ops: list[list[int]] = []
         self.buffers: list[tuple[int, int]] = []  # (steps T, padded channels)
         self.channels: list[int] = []  # true channels
@@ -166,6 +172,14 @@ class _Program:
         padded[:, :, :cout] = layout.numpy()
         # blocks of 32 output channels, each [k][c_in][its channels] (native_step.c, conv)
         packed = np.concatenate([padded[:, :, j : j + 32].reshape(-1) for j in range(0, cs, 32)])
+        flags = _TRANSPOSED if transposed else 0
+        halves = packed.astype(np.float16)
+        if self.half and np.array_equal(halves.astype(np.float32), packed):
+            # two float16 weights per float32 slot of the table; the same values exactly
+            halves = np.concatenate([halves, np.zeros(halves.size % 2, np.float16)])
+            packed = halves.view(np.float32)
+            flags |= _HALF
+            self.half_convs += 1
         bias = np.zeros(cs, np.float32)
         if module.bias is not None:
             bias[:cout] = module.bias.detach().float().numpy()
@@ -183,7 +197,7 @@ class _Program:
             pad=pad,
             woff=self.weight(packed),
             boff=self.weight(bias),
-            flags=_TRANSPOSED if transposed else 0,
+            flags=flags,
         )
         return out
 
@@ -200,7 +214,7 @@ class _Program:
             in_=buf,
             cout=c,
             tin=self.buffers[buf][0],
-            groups=norm.groups,
+            groups=getattr(norm, "groups", None) or norm.num_groups,
             woff=self.weight(norm.weight.detach().numpy()),
             boff=self.weight(norm.bias.detach().numpy()),
             film=film or 0,
@@ -262,11 +276,63 @@ class _Program:
         return offsets, top
 
 
+class _Compiled:
+    """A `_Program` ready to run: its operation and weight tables, its arena plan, and one
+    arena per thread and batch size."""
+
+    def __init__(self, prog: _Program, lib: ctypes.CDLL) -> None:
+        self.lib = lib
+        self.ops = np.ascontiguousarray(np.array(prog.ops, np.int32))
+        self.weights = np.ascontiguousarray(np.concatenate(prog.chunks))
+        self.steps = [t for t, _ in prog.buffers]
+        self.widths = [c for _, c in prog.buffers]
+        self.offsets, self.per_sample = prog.plan()
+        self.zero = np.zeros(max(self.widths) + 8, np.float32)
+        self.local = threading.local()
+        self.half_convs = prog.half_convs
+        self.convs = sum(1 for row in prog.ops if row[0] == _CONV)
+
+    def _arena(self, batch: int) -> tuple:
+        """This thread's arena for `batch` samples, as the pointers `dc_step` takes before
+        its batch argument (kept, with the arrays behind them, for the next call)."""
+        cached = getattr(self.local, "arenas", None)
+        if cached is None:
+            cached = self.local.arenas = {}
+        if batch not in cached:
+            rows = zip(self.offsets, self.steps, self.widths, strict=True)
+            table = np.array([(off * batch, t, c) for off, t, c in rows], np.int32).reshape(-1)
+            arena = np.zeros(self.per_sample * batch + 8, np.float32)
+            scratch = np.zeros(5 * max(self.widths), np.float32)
+            keep = (table, arena, scratch)
+            arrays = (table, arena, scratch, self.zero, self.weights)
+            pointers = (self.ops.ctypes.data, len(self.ops), *(a.ctypes.data for a in arrays))
+            cached[batch] = (keep, pointers)
+        return cached[batch][1]
+
+    def run(self, b, w, a, x, film=None, film_size=0, coef=None, noise=None, control=None):
+        """Run on contiguous float32 torch tensors (None: not read by this program);
+        the (B, W, A) result."""
+        out = torch.empty(b, w, a)
+        ptr = lambda t: None if t is None else t.data_ptr()  # noqa: E731
+        status = self.lib.dc_step(
+            *self._arena(b), b, w, a, ptr(x), ptr(film), film_size, ptr(coef), ptr(noise),
+            ptr(control), out.data_ptr(),
+        )  # fmt: skip
+        if status:
+            raise RuntimeError(f"native step: unknown operation {status - 1}")
+        return out
+
+
+def _contiguous(t: torch.Tensor) -> torch.Tensor:
+    return t.detach().float().contiguous()
+
+
 class NativeStep:
     """One denoising step of `net` (a `LeanDenoiser` built with stack=False) in compiled C.
 
     Called as `LeanStep`: (x (B, W, A), film (B, F), coef (6,), noise (B, W, A)[, control
-    (B, A, W)]) -> (B, W, A). The inputs are torch float32 tensors.
+    (B, A, W)]) -> (B, W, A). The inputs are torch float32 tensors. For Diff-Control,
+    `control_input` is `LeanDenoiser.control_input` compiled too.
     """
 
     def __init__(self, net, cache_dir: Path) -> None:
@@ -276,7 +342,8 @@ class NativeStep:
         self.window, self.action_dim = net.window, net.action_dim
         self.film_size = int(net.film_size)
         self.with_control = net.prev_encoder is not None
-        prog = _Program()
+        half = bool(self.lib.dc_half_weights())
+        prog = _Program(half)
         offsets, at = {}, 0
         for blk in net.blocks:
             offsets[id(blk)] = at
@@ -318,32 +385,40 @@ class NativeStep:
         if prog.buffers[eps] != (w, _pad8(a)):
             raise ConfigError("the network's output is not a (W, A) window")
         prog.op(_UPDATE, in_=eps)
-        self._ops = np.ascontiguousarray(np.array(prog.ops, np.int32))
-        self._weights = np.ascontiguousarray(np.concatenate(prog.chunks))
-        self._steps = [t for t, _ in prog.buffers]
-        self._widths = [c for _, c in prog.buffers]
-        self._offsets, self._per_sample = prog.plan()
-        widest = max(self._widths)
-        self._zero = np.zeros(widest + 8, np.float32)
-        self._local = threading.local()
+        self._step = _Compiled(prog, self.lib)
+        self._control = self._control_program(net, half) if self.with_control else None
         self.operations = len(prog.ops)
+        #: convolutions whose weights are stored as float16 (exactly), and all of them
+        self.half_convs, self.convs = self._step.half_convs, self._step.convs
+        #: bytes of the weight table a step reads
+        self.weight_bytes = int(self._step.weights.nbytes)
 
-    def _arena(self, batch: int) -> tuple:
-        """This thread's arena for `batch` samples, as the pointers `dc_step` takes before
-        its batch argument (kept, with the arrays behind them, for the next call)."""
-        cached = getattr(self._local, "arenas", None)
-        if cached is None:
-            cached = self._local.arenas = {}
-        if batch not in cached:
-            rows = zip(self._offsets, self._steps, self._widths, strict=True)
-            table = np.array([(off * batch, t, c) for off, t, c in rows], np.int32).reshape(-1)
-            arena = np.zeros(self._per_sample * batch + 8, np.float32)
-            scratch = np.zeros(5 * max(self._widths), np.float32)
-            keep = (table, arena, scratch)
-            arrays = (self._ops, table, arena, scratch, self._zero, self._weights)
-            pointers = (arrays[0].ctypes.data, len(self._ops), *(a.ctypes.data for a in arrays[1:]))
-            cached[batch] = (keep, pointers)
-        return cached[batch][1]
+    def _control_program(self, net, half: bool) -> _Compiled:
+        """Diff-Control's previous-window encoder: Conv1dBlock (conv, GroupNorm, Mish), then
+        its zero convolution (policy/controlnet.py)."""
+        block, zero = net.prev_encoder
+        conv, norm, _ = block.block
+        prog = _Program(half)
+        h = prog.buffer(self.window, self.action_dim)
+        prog.op(_LOAD, in_=0, out=h)
+        h = prog.conv(conv, h)
+        prog.norm_mish(norm, h)
+        h = prog.conv(zero, h)
+        prog.op(_STORE, in_=h)
+        return _Compiled(prog, self.lib)
+
+    def control_input(self, prev_norm: torch.Tensor) -> torch.Tensor:
+        """(B, W, A) normalised previous window -> (B, A, W), as `LeanDenoiser.control_input`
+        (a transposed view of a (B, W, A) tensor, which `__call__` reads without a copy)."""
+        if self._control is None:
+            raise ConfigError("this step has no transition model")
+        b, w, a = prev_norm.shape
+        if (w, a) != (self.window, self.action_dim):
+            raise ConfigError(
+                f"native step: expected a previous window (B, {self.window}, "
+                f"{self.action_dim}); got {tuple(prev_norm.shape)}"
+            )
+        return self._control.run(b, w, a, _contiguous(prev_norm)).transpose(1, 2)
 
     def __call__(self, x, film, coef, noise, control=None) -> torch.Tensor:
         b, w, a = x.shape
@@ -354,16 +429,6 @@ class NativeStep:
             )
         if self.with_control and control is None:
             raise ConfigError("this step is Diff-Control's: it needs the control input")
-        inputs = [x, film, coef, noise]
-        if self.with_control:
-            inputs.append(control.transpose(1, 2))
-        inputs = [t.detach().float().contiguous() for t in inputs]
-        out = torch.empty(b, w, a)
-        xs, fs, cs, ns = (t.data_ptr() for t in inputs[:4])
-        ctrl = inputs[4].data_ptr() if self.with_control else None
-        status = self.lib.dc_step(
-            *self._arena(b), b, w, a, xs, fs, self.film_size, cs, ns, ctrl, out.data_ptr()
-        )
-        if status:
-            raise RuntimeError(f"native step: unknown operation {status - 1}")
-        return out
+        ctrl = _contiguous(control.transpose(1, 2)) if self.with_control else None
+        x, film, coef, noise = (_contiguous(t) for t in (x, film, coef, noise))
+        return self._step.run(b, w, a, x, film, self.film_size, coef, noise, ctrl)

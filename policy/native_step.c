@@ -18,12 +18,15 @@
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#ifdef __F16C__
+#include <immintrin.h>
+#endif
 
 typedef float v8 __attribute__((vector_size(32), aligned(4)));
 typedef int32_t v8i __attribute__((vector_size(32), aligned(4)));
 
 #define OP_FIELDS 16
-enum { OP_LOAD = 0, OP_CONV = 1, OP_NORM = 2, OP_ADD = 3, OP_CONCAT = 4, OP_UPDATE = 5 };
+enum { OP_LOAD = 0, OP_CONV = 1, OP_NORM = 2, OP_ADD = 3, OP_CONCAT = 4, OP_UPDATE = 5, OP_STORE = 6 };
 /* op fields */
 enum {
     F_TYPE, F_IN, F_IN2, F_OUT, F_CIN, F_COUT, F_TIN, F_TOUT,
@@ -33,6 +36,7 @@ enum {
 #define FL_TRANSPOSED 1 /* OP_CONV: a ConvTranspose1d */
 #define FL_FILM_SCALE 2 /* OP_NORM: out = mish(norm) * scale + bias, film at F_FILM */
 #define FL_FILM_BIAS 4  /* OP_NORM: out = mish(norm) + bias */
+#define FL_HALF 8       /* OP_CONV: the weights are float16 (exactly the checkpoint's) */
 /* buffer table: 3 ints per buffer: arena offset (floats), steps T, channel stride (padded) */
 
 static inline v8 v8_splat(float x) { return (v8){x, x, x, x, x, x, x, x}; }
@@ -120,6 +124,47 @@ DEFINE_TILE(2)
 DEFINE_TILE(3)
 DEFINE_TILE(4)
 
+#ifdef __F16C__
+/* The same with float16 weights, widened as they are loaded: a step at batch 1 is bound by
+ * reading the weights (each is used for only a few rows), and these are half the bytes. */
+#define DEFINE_TILE_HALF(NV)                                                                   \
+    static inline void tile4h_##NV(v8 acc[4][4], const float *const rows[4],                 \
+                                   const uint16_t *w, int cin, int wstride) {                  \
+        v8 l[4][NV];                                                                           \
+        for (int r = 0; r < 4; r++)                                                            \
+            for (int v = 0; v < NV; v++) l[r][v] = acc[r][v];                                  \
+        const float *r0 = rows[0], *r1 = rows[1], *r2 = rows[2], *r3 = rows[3];                \
+        for (int ci = 0; ci < cin; ci++, w += wstride) {                                       \
+            v8 wv[NV];                                                                         \
+            for (int v = 0; v < NV; v++)                                                       \
+                wv[v] = (v8)_mm256_cvtph_ps(_mm_loadu_si128((const __m128i *)(w + 8 * v)));    \
+            const v8 x0 = v8_splat(r0[ci]), x1 = v8_splat(r1[ci]);                             \
+            const v8 x2 = v8_splat(r2[ci]), x3 = v8_splat(r3[ci]);                             \
+            for (int v = 0; v < NV; v++) {                                                     \
+                l[0][v] += x0 * wv[v];                                                         \
+                l[1][v] += x1 * wv[v];                                                         \
+                l[2][v] += x2 * wv[v];                                                         \
+                l[3][v] += x3 * wv[v];                                                         \
+            }                                                                                  \
+        }                                                                                      \
+        for (int r = 0; r < 4; r++)                                                            \
+            for (int v = 0; v < NV; v++) acc[r][v] = l[r][v];                                  \
+    }
+DEFINE_TILE_HALF(1)
+DEFINE_TILE_HALF(2)
+DEFINE_TILE_HALF(3)
+DEFINE_TILE_HALF(4)
+#endif
+
+/* 1 when this build reads float16 weights (FL_HALF), 0 when it has no F16C and needs float32. */
+int dc_half_weights(void) {
+#ifdef __F16C__
+    return 1;
+#else
+    return 0;
+#endif
+}
+
 /* The weights are packed per block of 32 output channels (the last block may be narrower):
  * block j holds [k][c_in][its channels] contiguously, so a tile reads them in order. Rows are
  * (sample, step) pairs, four per tile, so at batch > 1 the samples share each weight read. */
@@ -130,12 +175,15 @@ static void conv(const int32_t *op, const int32_t *bufs, float *arena, const flo
     const int stride = op[F_STRIDE], pad = op[F_PAD], transposed = op[F_FLAGS] & FL_TRANSPOSED;
     const int cs_in = bi[2], cs_out = bo[2]; /* cs_out: the padded output channels */
     const float *w = weights + op[F_WOFF], *bias = weights + op[F_BOFF];
+    const uint16_t *w16 = (const uint16_t *)(weights + op[F_WOFF]);
+    const int half = op[F_FLAGS] & FL_HALF;
+    (void)w16;
+    (void)half;
     const float *in = arena + bi[0];
     float *out = arena + bo[0];
     const int rows_n = batch * tout;
     for (int cb = 0; cb < cs_out; cb += 32) {
         const int nv = (cs_out - cb) / 8 < 4 ? (cs_out - cb) / 8 : 4;
-        const float *wb = w + (int64_t)cb * k_n * cin;
         for (int row0 = 0; row0 < rows_n; row0 += 4) {
             const int nr = rows_n - row0 < 4 ? rows_n - row0 : 4;
             v8 acc[4][4];
@@ -155,7 +203,20 @@ static void conv(const int32_t *op, const int32_t *bufs, float *arena, const flo
                     rows[r] = row ? row : zero;
                 }
                 if (!any) continue;
-                const float *wk = wb + (int64_t)k * cin * 8 * nv;
+                const int64_t at = (int64_t)cb * k_n * cin + (int64_t)k * cin * 8 * nv;
+#ifdef __F16C__
+                if (half) {
+                    const uint16_t *wk = w16 + at;
+                    switch (nv) {
+                    case 1: tile4h_1(acc, rows, wk, cin, 8); break;
+                    case 2: tile4h_2(acc, rows, wk, cin, 16); break;
+                    case 3: tile4h_3(acc, rows, wk, cin, 24); break;
+                    default: tile4h_4(acc, rows, wk, cin, 32); break;
+                    }
+                    continue;
+                }
+#endif
+                const float *wk = w + at;
                 switch (nv) {
                 case 1: tile4_1(acc, rows, wk, cin, 8); break;
                 case 2: tile4_2(acc, rows, wk, cin, 16); break;
@@ -278,6 +339,14 @@ static void update(const int32_t *op, const int32_t *bufs, const float *arena, c
     }
 }
 
+/* a buffer -> (B, W, A) unpadded */
+static void store(const int32_t *op, const int32_t *bufs, const float *arena, float *out,
+                  int batch, int w_n, int a_n) {
+    const int32_t *bi = bufs + 3 * op[F_IN];
+    for (int64_t r = 0; r < (int64_t)batch * w_n; r++)
+        memcpy(out + r * a_n, arena + bi[0] + r * bi[2], sizeof(float) * a_n);
+}
+
 /* Run the program `ops` (nops x OP_FIELDS) on `batch` samples. Returns 0, or the index + 1 of
  * an operation it does not know. `scratch` holds 5 x the widest padded channel count, `zero`
  * the widest input row of zeros. */
@@ -294,6 +363,7 @@ int dc_step(const int32_t *ops, int nops, const int32_t *bufs, float *arena, flo
         case OP_ADD: add(op, bufs, arena, batch); break;
         case OP_CONCAT: concat(op, bufs, arena, batch); break;
         case OP_UPDATE: update(op, bufs, arena, coef, x, noise, out, batch, w_n, a_n); break;
+        case OP_STORE: store(op, bufs, arena, out, batch, w_n, a_n); break;
         default: return i + 1;
         }
     }

@@ -285,6 +285,11 @@ def test_native_step_is_the_lean_step(tmp_path, method, film_scale, a):
     # each sample is its own: the batch's first sample alone gives the same row
     alone = step(*(t[:1] if t.ndim > 1 else t for t in args))
     torch.testing.assert_close(alone, got[:1], atol=1e-6, rtol=0)
+    if transition is not None:  # the previous window's encoder, compiled as well
+        prev = torch.randn(3, 8, a, generator=g)
+        torch.testing.assert_close(
+            step.control_input(prev), net.control_input(prev), atol=1e-5, rtol=0
+        )
 
 
 TINY = {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 8, "step_embed_dim": 16}
