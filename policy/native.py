@@ -96,21 +96,25 @@ def load_library(cache_dir: Path) -> ctypes.CDLL:
         i = ctypes.c_int
         lib.dc_step.argtypes = [p, i, p, p, p, p, p, i, i, i, p, p, i, p, p, p, p]
         lib.dc_step.restype = i
-        lib.dc_half_weights.argtypes = []
-        lib.dc_half_weights.restype = i
+        for name in ("dc_half_weights", "dc_lanes"):
+            getattr(lib, name).argtypes = []
+            getattr(lib, name).restype = i
         _library = lib
         return lib
 
 
-def _pad8(n: int) -> int:
-    return (n + 7) // 8 * 8
+def _pad(n: int, lanes: int) -> int:
+    """`n` channels rounded up to whole vectors of `lanes` floats."""
+    return -(-n // lanes) * lanes
 
 
 class _Program:
     """Operations, buffers and weights of one step, built by walking a `LeanDenoiser` in the
     order of its `forward` (the unstacked form: base, then the copy, then the merges)."""
 
-    def __init__(self, half: bool) -> None:
+    def __init__(self, half: bool, lanes: int) -> None:
+        #: floats per vector in the library (channels are padded to a multiple of it)
+        self.lanes = lanes
         #: store a convolution's weights as float16 where that is exact (the shipped
         #: checkpoints are saved in float16) and the library reads them (F16C)
         self.half = half
@@ -131,7 +135,7 @@ class _Program:
         return offset
 
     def buffer(self, steps: int, channels: int) -> int:
-        self.buffers.append((steps, _pad8(channels)))
+        self.buffers.append((steps, _pad(channels, self.lanes)))
         self.channels.append(channels)
         return len(self.buffers) - 1
 
@@ -167,11 +171,12 @@ class _Program:
             tout = (tin - 1) * stride - 2 * pad + k + int(module.output_padding[0])
         else:
             tout = (tin + 2 * pad - k) // stride + 1
-        cs = _pad8(cout)
+        cs, width = _pad(cout, self.lanes), 4 * self.lanes
         padded = np.zeros((k, cin, cs), np.float32)
         padded[:, :, :cout] = layout.numpy()
-        # blocks of 32 output channels, each [k][c_in][its channels] (native_step.c, conv)
-        packed = np.concatenate([padded[:, :, j : j + 32].reshape(-1) for j in range(0, cs, 32)])
+        # blocks of 4 vectors of output channels, each [k][c_in][its channels] (native_step.c)
+        blocks = [padded[:, :, j : j + width].reshape(-1) for j in range(0, cs, width)]
+        packed = np.concatenate(blocks)
         flags = _TRANSPOSED if transposed else 0
         halves = packed.astype(np.float16)
         if self.half and np.array_equal(halves.astype(np.float32), packed):
@@ -287,7 +292,7 @@ class _Compiled:
         self.steps = [t for t, _ in prog.buffers]
         self.widths = [c for _, c in prog.buffers]
         self.offsets, self.per_sample = prog.plan()
-        self.zero = np.zeros(max(self.widths) + 8, np.float32)
+        self.zero = np.zeros(max(self.widths) + 16, np.float32)
         self.local = threading.local()
         self.half_convs = prog.half_convs
         self.convs = sum(1 for row in prog.ops if row[0] == _CONV)
@@ -342,8 +347,8 @@ class NativeStep:
         self.window, self.action_dim = net.window, net.action_dim
         self.film_size = int(net.film_size)
         self.with_control = net.prev_encoder is not None
-        half = bool(self.lib.dc_half_weights())
-        prog = _Program(half)
+        half, lanes = bool(self.lib.dc_half_weights()), int(self.lib.dc_lanes())
+        prog = _Program(half, lanes)
         offsets, at = {}, 0
         for blk in net.blocks:
             offsets[id(blk)] = at
@@ -382,23 +387,23 @@ class NativeStep:
         h = prog.conv(final.conv, h)
         prog.norm_mish(final.norm, h)
         eps = prog.conv(net.final_conv, h)
-        if prog.buffers[eps] != (w, _pad8(a)):
+        if prog.buffers[eps] != (w, _pad(a, prog.lanes)):
             raise ConfigError("the network's output is not a (W, A) window")
         prog.op(_UPDATE, in_=eps)
         self._step = _Compiled(prog, self.lib)
-        self._control = self._control_program(net, half) if self.with_control else None
+        self._control = self._control_program(net, half, lanes) if self.with_control else None
         self.operations = len(prog.ops)
         #: convolutions whose weights are stored as float16 (exactly), and all of them
         self.half_convs, self.convs = self._step.half_convs, self._step.convs
         #: bytes of the weight table a step reads
         self.weight_bytes = int(self._step.weights.nbytes)
 
-    def _control_program(self, net, half: bool) -> _Compiled:
+    def _control_program(self, net, half: bool, lanes: int) -> _Compiled:
         """Diff-Control's previous-window encoder: Conv1dBlock (conv, GroupNorm, Mish), then
         its zero convolution (policy/controlnet.py)."""
         block, zero = net.prev_encoder
         conv, norm, _ = block.block
-        prog = _Program(half)
+        prog = _Program(half, lanes)
         h = prog.buffer(self.window, self.action_dim)
         prog.op(_LOAD, in_=0, out=h)
         h = prog.conv(conv, h)

@@ -5,8 +5,9 @@
  * builds from the restructured network (policy/fast.py, LeanDenoiser): convolutions, GroupNorm
  * with Mish and FiLM fused into one pass, additions, channel concatenation and the scheduler
  * update. Activations are stored time-major, [sample][step][channel], with the channel count
- * padded to a multiple of 8, so every inner loop runs over contiguous channels in 8-wide
- * vectors (GCC/Clang vector extensions; the compiler maps them to the machine's SIMD).
+ * padded to a multiple of the vector width (8 or 16 floats), so every inner loop runs over
+ * contiguous channels in whole vectors (GCC/Clang vector extensions; the compiler maps them
+ * to the machine's SIMD).
  *
  * Why: at batch 1 a step is ~10-18 MFLOP over ~500 framework operators, and a framework
  * spends about as long per operator as the arithmetic takes (docs/bench.md). Here the whole
@@ -22,8 +23,18 @@
 #include <immintrin.h>
 #endif
 
-typedef float v8 __attribute__((vector_size(32), aligned(4)));
-typedef int32_t v8i __attribute__((vector_size(32), aligned(4)));
+/* LANES floats per vector: 16 where the compiler targets AVX-512, else 8 (AVX2 and others;
+ * -DDC_LANES=8 forces it). policy/native.py pads channels to a multiple of it (dc_lanes). */
+#ifndef DC_LANES
+#if defined(__AVX512F__)
+#define DC_LANES 16
+#else
+#define DC_LANES 8
+#endif
+#endif
+#define LANES DC_LANES
+typedef float vf __attribute__((vector_size(4 * LANES), aligned(4)));
+typedef int32_t vfi __attribute__((vector_size(4 * LANES), aligned(4)));
 
 #define OP_FIELDS 16
 enum { OP_LOAD = 0, OP_CONV = 1, OP_NORM = 2, OP_ADD = 3, OP_CONCAT = 4, OP_UPDATE = 5, OP_STORE = 6 };
@@ -39,43 +50,43 @@ enum {
 #define FL_HALF 8       /* OP_CONV: the weights are float16 (exactly the checkpoint's) */
 /* buffer table: 3 ints per buffer: arena offset (floats), steps T, channel stride (padded) */
 
-static inline v8 v8_splat(float x) { return (v8){x, x, x, x, x, x, x, x}; }
+static inline vf vf_splat(float x) { return (vf){0} + x; }
 
-static inline v8 v8_load(const float *p) { return *(const v8 *)p; }
+static inline vf vf_load(const float *p) { return *(const vf *)p; }
 
-static inline void v8_store(float *p, v8 x) { *(v8 *)p = x; }
+static inline void vf_store(float *p, vf x) { *(vf *)p = x; }
 
-static inline v8 v8_select(v8i mask, v8 a, v8 b) { /* mask ? a : b, lanewise */
-    return (v8)((mask & (v8i)a) | (~mask & (v8i)b));
+static inline vf vf_select(vfi mask, vf a, vf b) { /* mask ? a : b, lanewise */
+    return (vf)((mask & (vfi)a) | (~mask & (vfi)b));
 }
 
 /* exp on [-87, 20] to ~2 ulp: 2^n * p(r), r = x - n ln2 in [-ln2/2, ln2/2]. */
-static inline v8 v8_exp(v8 x) {
-    const v8 hi = v8_splat(20.0f), lo = v8_splat(-87.0f);
-    x = v8_select(x > hi, hi, x);
-    x = v8_select(x < lo, lo, x);
-    const v8 magic = v8_splat(12582912.0f); /* 1.5 * 2^23: adds round to nearest */
-    v8 n = (x * v8_splat(1.44269504088896341f) + magic) - magic;
-    v8 r = x - n * v8_splat(0.693359375f);
-    r = r - n * v8_splat(-2.12194440e-4f);
-    v8 p = v8_splat(1.9875691500e-4f);
-    p = p * r + v8_splat(1.3981999507e-3f);
-    p = p * r + v8_splat(8.3334519073e-3f);
-    p = p * r + v8_splat(4.1665795894e-2f);
-    p = p * r + v8_splat(1.6666665459e-1f);
-    p = p * r + v8_splat(5.0000001201e-1f);
-    p = p * r * r + r + v8_splat(1.0f);
-    v8i e = (__builtin_convertvector(n, v8i) + 127) << 23;
-    v8 scale;
+static inline vf vf_exp(vf x) {
+    const vf hi = vf_splat(20.0f), lo = vf_splat(-87.0f);
+    x = vf_select(x > hi, hi, x);
+    x = vf_select(x < lo, lo, x);
+    const vf magic = vf_splat(12582912.0f); /* 1.5 * 2^23: adds round to nearest */
+    vf n = (x * vf_splat(1.44269504088896341f) + magic) - magic;
+    vf r = x - n * vf_splat(0.693359375f);
+    r = r - n * vf_splat(-2.12194440e-4f);
+    vf p = vf_splat(1.9875691500e-4f);
+    p = p * r + vf_splat(1.3981999507e-3f);
+    p = p * r + vf_splat(8.3334519073e-3f);
+    p = p * r + vf_splat(4.1665795894e-2f);
+    p = p * r + vf_splat(1.6666665459e-1f);
+    p = p * r + vf_splat(5.0000001201e-1f);
+    p = p * r * r + r + vf_splat(1.0f);
+    vfi e = (__builtin_convertvector(n, vfi) + 127) << 23;
+    vf scale;
     memcpy(&scale, &e, sizeof scale);
     return p * scale;
 }
 
 /* mish(x) = x tanh(softplus(x)) = x q / (q + 2) with q = e (e + 2), e = exp(x). */
-static inline v8 v8_mish(v8 x) {
-    v8 e = v8_exp(x);
-    v8 q = e * (e + v8_splat(2.0f));
-    return x * q / (q + v8_splat(2.0f));
+static inline vf vf_mish(vf x) {
+    vf e = vf_exp(x);
+    vf q = e * (e + vf_splat(2.0f));
+    return x * q / (q + vf_splat(2.0f));
 }
 
 /* Output rows t0..t0+R-1 of a convolution: the input row tap k reads for output row t, or
@@ -98,17 +109,17 @@ static inline const float *tap_row(const float *in, int cs, int tin, int t, int 
  * accumulators are copied into locals whose address is never taken, so that they stay in
  * registers across the loop (the caller's array might alias the rows for the compiler). */
 #define DEFINE_TILE(NV)                                                                        \
-    static inline void tile4_##NV(v8 acc[4][4], const float *const rows[4], const float *w,  \
+    static inline void tile4_##NV(vf acc[4][4], const float *const rows[4], const float *w,  \
                                   int cin, int wstride) {                                      \
-        v8 l[4][NV];                                                                           \
+        vf l[4][NV];                                                                           \
         for (int r = 0; r < 4; r++)                                                            \
             for (int v = 0; v < NV; v++) l[r][v] = acc[r][v];                                  \
         const float *r0 = rows[0], *r1 = rows[1], *r2 = rows[2], *r3 = rows[3];                \
         for (int ci = 0; ci < cin; ci++, w += wstride) {                                       \
-            v8 wv[NV];                                                                         \
-            for (int v = 0; v < NV; v++) wv[v] = v8_load(w + 8 * v);                           \
-            const v8 x0 = v8_splat(r0[ci]), x1 = v8_splat(r1[ci]);                             \
-            const v8 x2 = v8_splat(r2[ci]), x3 = v8_splat(r3[ci]);                             \
+            vf wv[NV];                                                                         \
+            for (int v = 0; v < NV; v++) wv[v] = vf_load(w + LANES * v);                           \
+            const vf x0 = vf_splat(r0[ci]), x1 = vf_splat(r1[ci]);                             \
+            const vf x2 = vf_splat(r2[ci]), x3 = vf_splat(r3[ci]);                             \
             for (int v = 0; v < NV; v++) {                                                     \
                 l[0][v] += x0 * wv[v];                                                         \
                 l[1][v] += x1 * wv[v];                                                         \
@@ -125,21 +136,29 @@ DEFINE_TILE(3)
 DEFINE_TILE(4)
 
 #ifdef __F16C__
+static inline vf widen(const uint16_t *w) { /* LANES float16 -> float32 */
+#if LANES == 16
+    return (vf)_mm512_cvtph_ps(_mm256_loadu_si256((const __m256i *)w));
+#else
+    return (vf)_mm256_cvtph_ps(_mm_loadu_si128((const __m128i *)w));
+#endif
+}
+
 /* The same with float16 weights, widened as they are loaded: a step at batch 1 is bound by
  * reading the weights (each is used for only a few rows), and these are half the bytes. */
 #define DEFINE_TILE_HALF(NV)                                                                   \
-    static inline void tile4h_##NV(v8 acc[4][4], const float *const rows[4],                 \
+    static inline void tile4h_##NV(vf acc[4][4], const float *const rows[4],                 \
                                    const uint16_t *w, int cin, int wstride) {                  \
-        v8 l[4][NV];                                                                           \
+        vf l[4][NV];                                                                           \
         for (int r = 0; r < 4; r++)                                                            \
             for (int v = 0; v < NV; v++) l[r][v] = acc[r][v];                                  \
         const float *r0 = rows[0], *r1 = rows[1], *r2 = rows[2], *r3 = rows[3];                \
         for (int ci = 0; ci < cin; ci++, w += wstride) {                                       \
-            v8 wv[NV];                                                                         \
+            vf wv[NV];                                                                         \
             for (int v = 0; v < NV; v++)                                                       \
-                wv[v] = (v8)_mm256_cvtph_ps(_mm_loadu_si128((const __m128i *)(w + 8 * v)));    \
-            const v8 x0 = v8_splat(r0[ci]), x1 = v8_splat(r1[ci]);                             \
-            const v8 x2 = v8_splat(r2[ci]), x3 = v8_splat(r3[ci]);                             \
+                wv[v] = widen(w + LANES * v);                                                  \
+            const vf x0 = vf_splat(r0[ci]), x1 = vf_splat(r1[ci]);                             \
+            const vf x2 = vf_splat(r2[ci]), x3 = vf_splat(r3[ci]);                             \
             for (int v = 0; v < NV; v++) {                                                     \
                 l[0][v] += x0 * wv[v];                                                         \
                 l[1][v] += x1 * wv[v];                                                         \
@@ -155,6 +174,9 @@ DEFINE_TILE_HALF(2)
 DEFINE_TILE_HALF(3)
 DEFINE_TILE_HALF(4)
 #endif
+
+/* floats per vector, the multiple that channels are padded to */
+int dc_lanes(void) { return LANES; }
 
 /* 1 when this build reads float16 weights (FL_HALF), 0 when it has no F16C and needs float32. */
 int dc_half_weights(void) {
@@ -182,13 +204,13 @@ static void conv(const int32_t *op, const int32_t *bufs, float *arena, const flo
     const float *in = arena + bi[0];
     float *out = arena + bo[0];
     const int rows_n = batch * tout;
-    for (int cb = 0; cb < cs_out; cb += 32) {
-        const int nv = (cs_out - cb) / 8 < 4 ? (cs_out - cb) / 8 : 4;
+    for (int cb = 0; cb < cs_out; cb += 4 * LANES) {
+        const int nv = (cs_out - cb) / LANES < 4 ? (cs_out - cb) / LANES : 4;
         for (int row0 = 0; row0 < rows_n; row0 += 4) {
             const int nr = rows_n - row0 < 4 ? rows_n - row0 : 4;
-            v8 acc[4][4];
+            vf acc[4][4];
             for (int r = 0; r < 4; r++)
-                for (int v = 0; v < nv; v++) acc[r][v] = v8_load(bias + cb + 8 * v);
+                for (int v = 0; v < nv; v++) acc[r][v] = vf_load(bias + cb + LANES * v);
             for (int k = 0; k < k_n; k++) {
                 const float *rows[4];
                 int any = 0;
@@ -203,30 +225,30 @@ static void conv(const int32_t *op, const int32_t *bufs, float *arena, const flo
                     rows[r] = row ? row : zero;
                 }
                 if (!any) continue;
-                const int64_t at = (int64_t)cb * k_n * cin + (int64_t)k * cin * 8 * nv;
+                const int64_t at = (int64_t)cb * k_n * cin + (int64_t)k * cin * LANES * nv;
 #ifdef __F16C__
                 if (half) {
                     const uint16_t *wk = w16 + at;
                     switch (nv) {
-                    case 1: tile4h_1(acc, rows, wk, cin, 8); break;
-                    case 2: tile4h_2(acc, rows, wk, cin, 16); break;
-                    case 3: tile4h_3(acc, rows, wk, cin, 24); break;
-                    default: tile4h_4(acc, rows, wk, cin, 32); break;
+                    case 1: tile4h_1(acc, rows, wk, cin, 1 * LANES); break;
+                    case 2: tile4h_2(acc, rows, wk, cin, 2 * LANES); break;
+                    case 3: tile4h_3(acc, rows, wk, cin, 3 * LANES); break;
+                    default: tile4h_4(acc, rows, wk, cin, 4 * LANES); break;
                     }
                     continue;
                 }
 #endif
                 const float *wk = w + at;
                 switch (nv) {
-                case 1: tile4_1(acc, rows, wk, cin, 8); break;
-                case 2: tile4_2(acc, rows, wk, cin, 16); break;
-                case 3: tile4_3(acc, rows, wk, cin, 24); break;
-                default: tile4_4(acc, rows, wk, cin, 32); break;
+                case 1: tile4_1(acc, rows, wk, cin, 1 * LANES); break;
+                case 2: tile4_2(acc, rows, wk, cin, 2 * LANES); break;
+                case 3: tile4_3(acc, rows, wk, cin, 3 * LANES); break;
+                default: tile4_4(acc, rows, wk, cin, 4 * LANES); break;
                 }
             }
             for (int r = 0; r < nr; r++)
                 for (int v = 0; v < nv; v++)
-                    v8_store(out + (int64_t)(row0 + r) * cs_out + cb + 8 * v, acc[r][v]);
+                    vf_store(out + (int64_t)(row0 + r) * cs_out + cb + LANES * v, acc[r][v]);
         }
     }
 }
@@ -245,10 +267,10 @@ static void norm(const int32_t *op, const int32_t *bufs, float *arena, const flo
     for (int b = 0; b < batch; b++) {
         float *x = arena + bb[0] + (int64_t)b * t_n * cs;
         /* per-channel sums over steps, then per group: mean; then the centred second moment */
-        for (int c = 0; c < cs; c += 8) v8_store(sum + c, v8_splat(0.0f));
+        for (int c = 0; c < cs; c += LANES) vf_store(sum + c, vf_splat(0.0f));
         for (int t = 0; t < t_n; t++)
-            for (int c = 0; c < cs; c += 8)
-                v8_store(sum + c, v8_load(sum + c) + v8_load(x + (int64_t)t * cs + c));
+            for (int c = 0; c < cs; c += LANES)
+                vf_store(sum + c, vf_load(sum + c) + vf_load(x + (int64_t)t * cs + c));
         for (int g = 0; g < g_n; g++) {
             double s = 0.0;
             for (int c = g * cg; c < (g + 1) * cg; c++) s += sum[c];
@@ -256,11 +278,11 @@ static void norm(const int32_t *op, const int32_t *bufs, float *arena, const flo
             for (int c = g * cg; c < (g + 1) * cg; c++) add[c] = mean;
         }
         for (int c = c_n; c < cs; c++) add[c] = 0.0f;
-        for (int c = 0; c < cs; c += 8) v8_store(sum + c, v8_splat(0.0f));
+        for (int c = 0; c < cs; c += LANES) vf_store(sum + c, vf_splat(0.0f));
         for (int t = 0; t < t_n; t++)
-            for (int c = 0; c < cs; c += 8) {
-                v8 d = v8_load(x + (int64_t)t * cs + c) - v8_load(add + c);
-                v8_store(sum + c, v8_load(sum + c) + d * d);
+            for (int c = 0; c < cs; c += LANES) {
+                vf d = vf_load(x + (int64_t)t * cs + c) - vf_load(add + c);
+                vf_store(sum + c, vf_load(sum + c) + d * d);
             }
         for (int g = 0; g < g_n; g++) {
             double s = 0.0;
@@ -284,10 +306,10 @@ static void norm(const int32_t *op, const int32_t *bufs, float *arena, const flo
         }
         for (int t = 0; t < t_n; t++) {
             float *row = x + (int64_t)t * cs;
-            for (int c = 0; c < cs; c += 8) {
-                v8 y = v8_mish(v8_load(row + c) * v8_load(mul + c) + v8_load(add + c));
-                if (has_film) y = y * v8_load(fsc + c) + v8_load(fbi + c);
-                v8_store(row + c, y);
+            for (int c = 0; c < cs; c += LANES) {
+                vf y = vf_mish(vf_load(row + c) * vf_load(mul + c) + vf_load(add + c));
+                if (has_film) y = y * vf_load(fsc + c) + vf_load(fbi + c);
+                vf_store(row + c, y);
             }
         }
     }
@@ -298,7 +320,7 @@ static void add(const int32_t *op, const int32_t *bufs, float *arena, int batch)
     const int64_t n = (int64_t)batch * bo[1] * bo[2];
     const float *a = arena + ba[0], *b = arena + bb[0];
     float *o = arena + bo[0];
-    for (int64_t i = 0; i < n; i += 8) v8_store(o + i, v8_load(a + i) + v8_load(b + i));
+    for (int64_t i = 0; i < n; i += LANES) vf_store(o + i, vf_load(a + i) + vf_load(b + i));
 }
 
 static void concat(const int32_t *op, const int32_t *bufs, float *arena, int batch) {
