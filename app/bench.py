@@ -20,6 +20,7 @@ import json
 import multiprocessing
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -262,11 +263,11 @@ def policy_rows(policies, fast, obs, batches, repeats, sampler, steps, phase) ->
 
 
 def _backend(path: str, sampler, policy, n: int) -> str:
-    from policy.fast import EAGER_FROM_WINDOWS, sampler_backend
+    from policy.fast import hands_to_eager, sampler_backend
 
     if path == "eager":
         return "eager"
-    if policy.stochastic and n >= EAGER_FROM_WINDOWS:
+    if policy.stochastic and hands_to_eager(sampler_backend(sampler), n):
         return "eager(N)"  # the fast path hands calls this large to the policy's own sample
     return sampler_backend(sampler)
 
@@ -430,7 +431,8 @@ def candidate_rows(task: str, repeats: int, inductor: bool) -> list[dict]:
     """One denoising step (N=1) of the shipped Diffusion Policy and Diff-Control through each
     way of running it, interleaved: the eager `predict_noise`, the restructured network in
     eager torch (transition model stacked or separate), TorchScript (trace, freeze,
-    optimize_for_inference), onnxruntime, and (with `inductor`) torch.compile."""
+    optimize_for_inference), the native C step (policy/native.py; unstacked), onnxruntime,
+    and (with `inductor`) torch.compile."""
     import tempfile
     import warnings
 
@@ -475,6 +477,15 @@ def candidate_rows(task: str, repeats: int, inductor: bool) -> list[dict]:
                         torch.jit.freeze(torch.jit.trace(step, args))
                     )
                 calls[f"restructured, TorchScript{tag}"] = lambda s=traced, z=args: s(*z)
+                if not stack:
+                    try:
+                        from policy.errors import ConfigError
+                        from policy.native import NativeStep
+
+                        native_step = NativeStep(net, Path(tmp))
+                        calls[f"restructured, native C{tag}"] = lambda s=native_step, z=args: s(*z)
+                    except ConfigError as exc:
+                        print(f"(no native candidate: {exc})", file=sys.stderr)
                 if onnxruntime_available():
                     names = ["x", "film", "coef", "noise", "control"][: len(args)]
                     path = Path(tmp) / f"{method}-{label or 'base'}.onnx"

@@ -18,7 +18,6 @@ Actions in and out are in raw units; normalisation to [-1, 1] happens inside the
 from __future__ import annotations
 
 import math
-
 from abc import ABC, abstractmethod
 from collections.abc import Iterable
 

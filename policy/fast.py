@@ -528,10 +528,19 @@ class _OrtModule:
 
 
 BACKENDS = ("auto", "native", "onnxruntime", "torch")
-#: From this many windows per call the policy's own `sample` is used: at batch 32 torch's
-#: convolutions beat onnxruntime's and the per-operator overhead that the restructured
-#: network saves is a small part of the time (docs/bench.md).
+#: From this many windows per call the onnxruntime and torch backends hand the call to the
+#: policy's own `sample`: at batch 32 torch's convolutions beat onnxruntime's and the
+#: per-operator overhead that the restructured network saves is a small part of the time
+#: (docs/bench.md). The native step shares each weight read among the samples and stays
+#: faster than eager at every batch, so it has no such limit.
 EAGER_FROM_WINDOWS = 32
+
+
+def hands_to_eager(backend: str, windows: int) -> bool:
+    """Whether a fast sampler of `backend` runs a call of `windows` windows eagerly."""
+    return backend != "native" and windows >= EAGER_FROM_WINDOWS
+
+
 #: bumped when the exported graphs change, so stale cached ones are not reused.
 _GRAPH_VERSION = "4"
 _warned: set[str] = set()
@@ -737,7 +746,7 @@ class FastSampler:
                 f"Denoising steps should be between 1 and {opts.num_train_timesteps}. Got {steps}."
             )
         b = policy.check_batch(obs, need_action=False)
-        if b * num_samples >= EAGER_FROM_WINDOWS:
+        if hands_to_eager(self.backend, b * num_samples):
             return policy.sample(obs, num_samples, prev_action, generator, steps, sampler)
         feature = self._encode(obs, b)
         net, run, control = self.base, self._run_base, None

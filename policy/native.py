@@ -59,7 +59,9 @@ def _machine_key(cc: str) -> str:
     try:
         cpu = Path("/proc/cpuinfo").read_text()
         digest.update(next((ln for ln in cpu.splitlines() if ln.startswith("flags")), "").encode())
-        digest.update(next((ln for ln in cpu.splitlines() if ln.startswith("model name")), "").encode())
+        digest.update(
+            next((ln for ln in cpu.splitlines() if ln.startswith("model name")), "").encode()
+        )
     except OSError:
         digest.update(platform.processor().encode())
     return digest.hexdigest()[:16]

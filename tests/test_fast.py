@@ -72,13 +72,19 @@ def test_fast_windows_equal_the_eager_ones(shipped, cache, backend, method, samp
     assert changed == (method == "diff_control")
 
 
-def test_large_batches_go_to_the_policys_own_sample(shipped, cache):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_large_batches_go_to_the_policys_own_sample_except_native(shipped, cache, backend):
     policy = shipped["diff_control"]
-    quick = fast.FastSampler(policy, cache_dir=cache)
+    quick = fast.FastSampler(policy, backend=backend, cache_dir=cache)
     obs = duck_obs()
     prev = seeded(policy, obs)[:, 0]
     n = fast.EAGER_FROM_WINDOWS
-    assert torch.equal(seeded(quick, obs, n, prev), seeded(policy, obs, n, prev))
+    got, eager = seeded(quick, obs, n, prev), seeded(policy, obs, n, prev)
+    if backend == "native":  # its own path at every batch, the same windows within rounding
+        assert not torch.equal(got, eager)
+        np.testing.assert_allclose(got.numpy(), eager.numpy(), atol=ATOL, rtol=0)
+    else:
+        assert torch.equal(got, eager)
 
 
 @pytest.mark.skipif(not fast.onnxruntime_available(), reason="needs onnxruntime")
