@@ -477,7 +477,7 @@ def candidate_rows(task: str, repeats: int, inductor: bool) -> list[dict]:
                         torch.jit.freeze(torch.jit.trace(step, args))
                     )
                 calls[f"restructured, TorchScript{tag}"] = lambda s=traced, z=args: s(*z)
-                if not stack:
+                if not stack or transition is None:  # the native step runs the copy after
                     try:
                         from policy.errors import ConfigError
                         from policy.native import NativeStep
