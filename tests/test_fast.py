@@ -341,3 +341,28 @@ def test_a_failing_build_is_a_clear_error_and_auto_falls_back(monkeypatch, tmp_p
     with pytest.warns(RuntimeWarning, match="native step is unavailable"):
         got = fast.make_fast(tiny_policy(seed=1), cache_dir=tmp_path)
     assert fast.sampler_backend(got) in ("onnxruntime", "torch")
+
+
+@needs_cc
+def test_native_step_from_two_threads_at_once(tmp_path):
+    """The demo's executor and its overlay sampler share one fast path on two threads: each
+    thread has its own arena, so concurrent calls give what calls one at a time give."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    policy = tiny_policy(seed=7, action_dim=2)
+    step = native.NativeStep(fast.LeanDenoiser(policy.unet, 8, 2).eval(), tmp_path)
+    g = torch.Generator().manual_seed(1)
+    calls = [
+        (
+            torch.randn(n, 8, 2, generator=g),
+            torch.randn(n, step.film_size, generator=g),
+            torch.tensor([1.1, 0.2, 0.9, 0.0, 0.1, 0.0]),
+            torch.zeros(n, 8, 2),
+        )
+        for n in (1, 3) * 20
+    ]
+    alone = [step(*c) for c in calls]
+    with ThreadPoolExecutor(2) as pool:
+        together = list(pool.map(lambda c: step(*c), calls))
+    for a, b in zip(alone, together, strict=True):
+        assert torch.equal(a, b)
