@@ -16,10 +16,11 @@ restructures the work so that per window there is as little of it as possible:
   coefficients, so a step is x0 = clip(a x - b eps), x <- c x0 + d x + e eps + s noise.
 
 `LeanDenoiser` is that network as a plain torch module. `FastSampler` runs it with a backend:
-"onnxruntime" (the network exported to ONNX once per policy and cached on disk; it runs the
-~150 operators of a step in a few hundred microseconds) or "torch" (the same restructured
-network in eager torch, the fallback when onnxruntime is not installed). `make_fast_sampler`
-picks the backend and says once when it has to fall back.
+"native" (each step one call into C compiled once per machine, `policy/native.py`; the
+observation encoder in onnxruntime), "onnxruntime" (the network exported to ONNX once per
+policy and cached on disk; a step is a few hundred of its operators) or "torch" (the same
+restructured network in eager torch). `make_fast` picks the first that works, in that order,
+and says once when it has to fall back.
 """
 
 from __future__ import annotations
@@ -605,8 +606,9 @@ class FastSampler:
     Args:
         policy: a loaded `DiffusionPolicy` or `DiffControlPolicy` (its weights are copied now;
             rebuild the sampler if they change).
-        backend: "onnxruntime", "torch" (the restructured network in eager torch), or "auto":
-            onnxruntime when installed, else torch (said once).
+        backend: "native" (the steps in compiled C, policy/native.py), "onnxruntime", "torch"
+            (the restructured network in eager torch), or "auto": native where a C compiler
+            builds it, else onnxruntime when installed, else torch (a fallback is said once).
         threads: the backend's intra-op threads; default torch's current thread count.
         cache_dir: where the exported ONNX graphs are kept across runs (keyed by a hash of the
             weights); default `default_cache_dir()`.
@@ -635,33 +637,47 @@ class FastSampler:
             raise ConfigError(
                 f"Unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}."
             )
-        if backend == "auto":
+        auto = backend == "auto"
+        if auto:
             backend = _auto_backend(cache_dir)
         elif backend == "onnxruntime" and not onnxruntime_available():
             raise ConfigError("backend='onnxruntime' needs the onnxruntime package installed.")
         self.policy = policy.eval()
-        self.backend = backend
         self.threads = int(threads or torch.get_num_threads())
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-        cfg = policy.config
+        self.encoder = LeanEncoder(policy.obs_encoder).eval()
+        self._tables: dict[tuple[str, int], StepTable] = {}
+        try:
+            self._build(backend)
+        except ConfigError as exc:
+            if not (auto and backend == "native"):
+                raise
+            # a network the native step does not run (policy/native.py says which part)
+            fallback = "onnxruntime" if onnxruntime_available() else "torch"
+            _say_once(f"The native step cannot run this network ({exc}); using {fallback}.")
+            self._build(fallback)
+        self._run_encoder = self._backend_encoder()
+
+    # ---- building ----------------------------------------------------------------------
+    def _build(self, backend: str) -> None:
+        """The restructured networks and their steps on `backend`."""
+        policy, cfg = self.policy, self.policy.config
+        self.backend = backend
         transition = getattr(policy, "transition", None) if policy.uses_history else None
         w, a = cfg.window, cfg.action_dim
         #: the network given a previous window (Diff-Control), and the base alone (every
         #: diffusion policy; Diff-Control's first window of an episode).
         self.base = LeanDenoiser(policy.unet, w, a).eval()
         # Stacked (grouped convolutions) has fewer operators, which is what onnxruntime's time
-        # follows; eager torch's grouped Conv1d is slower than two plain ones (docs/bench.md).
-        stack = backend == "onnxruntime"  # the native step runs the copy after the base
+        # follows; eager torch's grouped Conv1d is slower than two plain ones (docs/bench.md);
+        # the native step runs the copy after the base.
+        stack = backend == "onnxruntime"
         self.full = (
             LeanDenoiser(policy.unet, w, a, transition, stack=stack).eval() if transition else None
         )
-        self.encoder = LeanEncoder(policy.obs_encoder).eval()
-        self._tables: dict[tuple[str, int], StepTable] = {}
         self._run_base = self._backend_step(self.base, "base")
         self._run_full = self._backend_step(self.full, "full") if self.full else None
-        self._run_encoder = self._backend_encoder()
 
-    # ---- building ----------------------------------------------------------------------
     def _backend_step(self, net: LeanDenoiser, part: str):
         step = LeanStep(net).eval()
         if self.backend == "torch":

@@ -366,3 +366,23 @@ def test_native_step_from_two_threads_at_once(tmp_path):
         together = list(pool.map(lambda c: step(*c), calls))
     for a, b in zip(alone, together, strict=True):
         assert torch.equal(a, b)
+
+
+@needs_cc
+def test_a_network_the_native_step_refuses_falls_back_to_onnxruntime(monkeypatch, tmp_path):
+    """auto: a network the native program cannot express (here: refused on purpose) runs on
+    the next backend, said once; an explicit backend="native" raises instead."""
+
+    def refuse(net, cache_dir):
+        raise ConfigError("GroupNorm eps 1e-3 is not 1e-5")
+
+    monkeypatch.setattr(native, "NativeStep", refuse)
+    monkeypatch.setattr(fast, "_warned", set())
+    policy = tiny_policy(seed=8)
+    with pytest.warns(RuntimeWarning, match="cannot run this network.*eps"):
+        got = fast.FastSampler(policy, cache_dir=tmp_path)
+    assert got.backend == ("onnxruntime" if fast.onnxruntime_available() else "torch")
+    obs = {"state": torch.tensor([[0.1]])}
+    torch.testing.assert_close(seeded(got, obs, 2), seeded(policy, obs, 2), atol=1e-5, rtol=0)
+    with pytest.raises(ConfigError, match="eps"):
+        fast.FastSampler(policy, backend="native", cache_dir=tmp_path)
