@@ -105,36 +105,6 @@ static inline const float *tap_row(const float *in, int cs, int tin, int t, int 
     return in + (int64_t)ti * cs;
 }
 
-/* acc[r][v] += sum_ci rows[r][ci] * w[ci][cb + 8 v], for R = 4 rows and NV vectors. The
- * accumulators are copied into locals whose address is never taken, so that they stay in
- * registers across the loop (the caller's array might alias the rows for the compiler). */
-#define DEFINE_TILE(NV)                                                                        \
-    static inline void tile4_##NV(vf acc[4][4], const float *const rows[4], const float *w,  \
-                                  int cin, int wstride) {                                      \
-        vf l[4][NV];                                                                           \
-        for (int r = 0; r < 4; r++)                                                            \
-            for (int v = 0; v < NV; v++) l[r][v] = acc[r][v];                                  \
-        const float *r0 = rows[0], *r1 = rows[1], *r2 = rows[2], *r3 = rows[3];                \
-        for (int ci = 0; ci < cin; ci++, w += wstride) {                                       \
-            vf wv[NV];                                                                         \
-            for (int v = 0; v < NV; v++) wv[v] = vf_load(w + LANES * v);                           \
-            const vf x0 = vf_splat(r0[ci]), x1 = vf_splat(r1[ci]);                             \
-            const vf x2 = vf_splat(r2[ci]), x3 = vf_splat(r3[ci]);                             \
-            for (int v = 0; v < NV; v++) {                                                     \
-                l[0][v] += x0 * wv[v];                                                         \
-                l[1][v] += x1 * wv[v];                                                         \
-                l[2][v] += x2 * wv[v];                                                         \
-                l[3][v] += x3 * wv[v];                                                         \
-            }                                                                                  \
-        }                                                                                      \
-        for (int r = 0; r < 4; r++)                                                            \
-            for (int v = 0; v < NV; v++) acc[r][v] = l[r][v];                                  \
-    }
-DEFINE_TILE(1)
-DEFINE_TILE(2)
-DEFINE_TILE(3)
-DEFINE_TILE(4)
-
 #ifdef __F16C__
 static inline vf widen(const uint16_t *w) { /* LANES float16 -> float32 */
 #if LANES == 16
@@ -143,20 +113,24 @@ static inline vf widen(const uint16_t *w) { /* LANES float16 -> float32 */
     return (vf)_mm256_cvtph_ps(_mm_loadu_si128((const __m128i *)w));
 #endif
 }
+#endif
 
-/* The same with float16 weights, widened as they are loaded: a step at batch 1 is bound by
- * reading the weights (each is used for only a few rows), and these are half the bytes. */
-#define DEFINE_TILE_HALF(NV)                                                                   \
-    static inline void tile4h_##NV(vf acc[4][4], const float *const rows[4],                 \
-                                   const uint16_t *w, int cin, int wstride) {                  \
+/* NAME: acc[r][v] += sum_ci rows[r][ci] * w[ci][LANES v ..], for R = 4 rows and NV vectors,
+ * weights of type WT read by LOADW. The accumulators are copied into locals whose address is
+ * never taken, so that they stay in registers across the loop (the caller's array might
+ * alias the rows for the compiler). With float16 weights (tile4h_*, widened as they are
+ * loaded) a step reads half the bytes: at batch 1 it is bound by reading the weights, each
+ * used for only a few rows. */
+#define DEFINE_TILE(NAME, NV, WT, LOADW)                                                       \
+    static inline void NAME(vf acc[4][4], const float *const rows[4], const WT *w, int cin,  \
+                            int wstride) {                                                     \
         vf l[4][NV];                                                                           \
         for (int r = 0; r < 4; r++)                                                            \
             for (int v = 0; v < NV; v++) l[r][v] = acc[r][v];                                  \
         const float *r0 = rows[0], *r1 = rows[1], *r2 = rows[2], *r3 = rows[3];                \
         for (int ci = 0; ci < cin; ci++, w += wstride) {                                       \
             vf wv[NV];                                                                         \
-            for (int v = 0; v < NV; v++)                                                       \
-                wv[v] = widen(w + LANES * v);                                                  \
+            for (int v = 0; v < NV; v++) wv[v] = LOADW(w + LANES * v);                         \
             const vf x0 = vf_splat(r0[ci]), x1 = vf_splat(r1[ci]);                             \
             const vf x2 = vf_splat(r2[ci]), x3 = vf_splat(r3[ci]);                             \
             for (int v = 0; v < NV; v++) {                                                     \
@@ -169,10 +143,15 @@ static inline vf widen(const uint16_t *w) { /* LANES float16 -> float32 */
         for (int r = 0; r < 4; r++)                                                            \
             for (int v = 0; v < NV; v++) acc[r][v] = l[r][v];                                  \
     }
-DEFINE_TILE_HALF(1)
-DEFINE_TILE_HALF(2)
-DEFINE_TILE_HALF(3)
-DEFINE_TILE_HALF(4)
+DEFINE_TILE(tile4_1, 1, float, vf_load)
+DEFINE_TILE(tile4_2, 2, float, vf_load)
+DEFINE_TILE(tile4_3, 3, float, vf_load)
+DEFINE_TILE(tile4_4, 4, float, vf_load)
+#ifdef __F16C__
+DEFINE_TILE(tile4h_1, 1, uint16_t, widen)
+DEFINE_TILE(tile4h_2, 2, uint16_t, widen)
+DEFINE_TILE(tile4h_3, 3, uint16_t, widen)
+DEFINE_TILE(tile4h_4, 4, uint16_t, widen)
 #endif
 
 /* floats per vector, the multiple that channels are padded to */

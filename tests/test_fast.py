@@ -135,13 +135,18 @@ def test_step_table_is_the_diffusers_scheduler(sampler, steps):
         x = want
 
 
-def test_without_onnxruntime_the_fast_path_says_so_once_and_still_matches(
-    monkeypatch, cache, shipped
-):
-    monkeypatch.setattr(fast, "onnxruntime_available", lambda: False)
+@pytest.fixture
+def no_compiler(monkeypatch):
+    """A machine without a C compiler (and nothing said yet)."""
     monkeypatch.setattr(native, "compiler", lambda: None)
     monkeypatch.setattr(native, "_library", None)
     monkeypatch.setattr(fast, "_warned", set())
+
+
+def test_without_onnxruntime_the_fast_path_says_so_once_and_still_matches(
+    monkeypatch, cache, shipped, no_compiler
+):
+    monkeypatch.setattr(fast, "onnxruntime_available", lambda: False)
     policy = tiny_policy(seed=1)
     with pytest.warns(RuntimeWarning, match="onnxruntime is not installed") as record:
         first = fast.make_fast(policy, cache_dir=cache)
@@ -317,12 +322,9 @@ def test_native_step_refuses_wrong_inputs(tmp_path):
         native.NativeStep(stacked, tmp_path)
 
 
-def test_without_a_compiler_auto_says_so_once_and_uses_onnxruntime(monkeypatch, tmp_path):
+def test_without_a_compiler_auto_says_so_once_and_uses_onnxruntime(no_compiler, tmp_path):
     if not fast.onnxruntime_available():
         pytest.skip("needs onnxruntime")
-    monkeypatch.setattr(native, "compiler", lambda: None)
-    monkeypatch.setattr(native, "_library", None)
-    monkeypatch.setattr(fast, "_warned", set())
     policy = tiny_policy(seed=1)
     with pytest.warns(RuntimeWarning, match="native step is unavailable.*C compiler") as record:
         first = fast.make_fast(policy, cache_dir=tmp_path)
