@@ -40,6 +40,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "at least the execution horizon; the checkpoint's config records it, and evaluation "
         "and the demo read it from there (Diff-Control on a --base needs the base's W)",
     )
+    p.add_argument(
+        "--execution-horizon",
+        type=int,
+        metavar="H",
+        help="robot tasks: the execution horizon h instead of the task's (scenes/config.py): "
+        "the actions executed per window, and the offset of the previous window that "
+        "Diff-Control's transition model conditions on; 1 <= h <= W; the checkpoint's config "
+        "records it (Diff-Control on a --base defaults to the base's)",
+    )
     p.add_argument("--steps", type=int, help="optimiser steps (default: the task's preset)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
@@ -67,17 +76,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
-def _with_window(config, dataset, window: int):
-    """`config` and `dataset` with windows of `window` actions (checked)."""
+def _with_windows(config, dataset, window: int | None, horizon: int | None):
+    """`config` and `dataset` with windows of `window` actions and execution horizon
+    `horizon` (either None: the task's), checked together."""
     import dataclasses
 
-    if window < 4 or window % 4 or window < config.execution_horizon:
+    window = config.window if window is None else window
+    horizon = config.execution_horizon if horizon is None else horizon
+    if window < 4 or window % 4:
+        raise CliError(f"--window should be a positive multiple of 4. Got {window}.")
+    if not 1 <= horizon <= window:
         raise CliError(
-            f"--window should be a multiple of 4 and at least the execution horizon "
-            f"({config.execution_horizon}). Got {window}."
+            f"The execution horizon should be between 1 and the window ({window}). Got {horizon}."
         )
-    dataset.window = window  # windows are cut at batch time (policy.dataset.WindowDataset)
-    return dataclasses.replace(config, window=window), dataset
+    # windows and previous windows are cut at batch time (policy.dataset.WindowDataset)
+    dataset.window, dataset.execution_horizon = window, horizon
+    return dataclasses.replace(config, window=window, execution_horizon=horizon), dataset
 
 
 def run(args: argparse.Namespace) -> int:
@@ -101,8 +115,9 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(
             f"--data is required for task {args.task!r} (make one with `diffcontrol collect`)."
         )
-    if args.window is not None and not task(args.task).simulated:
-        raise CliError("--window applies to the robot tasks (drum, duck), not the cosine toy.")
+    for flag, value in (("--window", args.window), ("--execution-horizon", args.execution_horizon)):
+        if value is not None and not task(args.task).simulated:
+            raise CliError(f"{flag} applies to the robot tasks (drum, duck), not the cosine toy.")
     if args.base and args.method != "diff_control":
         raise CliError("--base only applies to --method diff_control.")
     if args.blind_transition_prob is not None and args.method != "diff_control":
@@ -119,8 +134,8 @@ def run(args: argparse.Namespace) -> int:
     config, dataset = build_dataset(
         args.task, args.method, args.data, episodes=args.episodes, seed=args.seed
     )
-    if args.window is not None:
-        config, dataset = _with_window(config, dataset, args.window)
+    if args.window is not None or args.execution_horizon is not None:
+        config, dataset = _with_windows(config, dataset, args.window, args.execution_horizon)
     # What the training windows were prepared with for a blocked camera (config.json).
     augment = dataset.augment
     data_meta = {"occlusion_augment": augment.describe() if augment is not None else None}
@@ -142,6 +157,9 @@ def run(args: argparse.Namespace) -> int:
                     f"run {config.window}: pass --window {base.config.window} (or train a new "
                     "base)."
                 )
+            if args.execution_horizon is None:  # the base's, so training matches what it says
+                h = base.config.execution_horizon
+                config, dataset = _with_windows(config, dataset, None, h)
         else:
             base_cfg = config.for_method("diffusion_policy")
             base = fit(build_policy(base_cfg))
@@ -162,6 +180,11 @@ def run(args: argparse.Namespace) -> int:
         if args.blind_transition_prob is not None:
             options["blind_transition_prob"] = args.blind_transition_prob
         policy = DiffControlPolicy.from_base(base.cpu(), **options)
+        # h is not part of the networks: the transition model is trained, and evaluated, with
+        # the offset this run's windows are cut with
+        policy.config = dataclasses.replace(
+            policy.config, execution_horizon=config.execution_horizon
+        )
         _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
         meta = {"base_checkpoint": str(args.base or out / "base"), **data_meta}
         stage_two = preset(args.task, args.method).transition_steps

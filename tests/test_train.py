@@ -346,3 +346,42 @@ def test_train_window_sets_the_checkpoints_window_and_a_mismatched_base_is_refus
         )
         == 2
     )
+
+
+def test_train_execution_horizon_is_recorded_and_diff_control_takes_the_bases(
+    tmp_path, capsys, monkeypatch
+):
+    """--execution-horizon sets h in the checkpoint (what evaluation executes per window) and
+    the offset the transition model's previous windows are cut with; a Diff-Control stage
+    two on a --base takes the base's h unless told otherwise."""
+    import policy.train
+    from app import cli
+
+    data = str(tmp_path / "drum.zarr")
+    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
+    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
+    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    base = tmp_path / "dp24h12"
+    argv = [*train, "--method", "diffusion_policy", "--window", "24", "--execution-horizon", "12"]
+    assert cli.main([*argv, "--out", str(base)]) == 0
+    assert load_checkpoint(base).config.execution_horizon == 12
+    offsets = []
+    real_train = policy.train.train
+
+    def recording_train(pol, dataset, *args, **kwargs):
+        offsets.append(dataset.execution_horizon)
+        return real_train(pol, dataset, *args, **kwargs)
+
+    monkeypatch.setattr(policy.train, "train", recording_train)
+    dc = ["--method", "diff_control", "--base", str(base), "--window", "24"]
+    assert cli.main([*train, *dc, "--out", str(tmp_path / "dc")]) == 0
+    assert load_checkpoint(tmp_path / "dc").config.execution_horizon == 12 and offsets == [12]
+    assert cli.main([*train, *dc, "--execution-horizon", "6", "--out", str(tmp_path / "dc6")]) == 0
+    assert load_checkpoint(tmp_path / "dc6").config.execution_horizon == 6 and offsets[-1] == 6
+    capsys.readouterr()
+    for bad in ("0", "25"):
+        code = cli.main([*argv[:-1], bad, "--out", str(tmp_path / f"bad{bad}")])
+        assert code == 2 and "between 1 and the window (24)" in capsys.readouterr().err
+    cosine = ["train", "--task", "cosine", "--method", "diffusion_policy", "--no-progress"]
+    assert cli.main([*cosine, "--execution-horizon", "4", "--out", str(tmp_path / "c")]) == 2
+    assert "robot tasks" in capsys.readouterr().err
