@@ -166,9 +166,10 @@ int dc_half_weights(void) {
 #endif
 }
 
-/* The weights are packed per block of 32 output channels (the last block may be narrower):
- * block j holds [k][c_in][its channels] contiguously, so a tile reads them in order. Rows are
- * (sample, step) pairs, four per tile, so at batch > 1 the samples share each weight read. */
+/* The weights are packed per block of 4 vectors of output channels (the last block may be
+ * narrower): a block holds [k][c_in][its channels] contiguously, so a tile reads them in
+ * order. Rows are (sample, step) pairs, four per tile, so at batch > 1 the samples share each
+ * weight read. */
 static void conv(const int32_t *op, const int32_t *bufs, float *arena, const float *weights,
                  const float *zero, int batch) {
     const int32_t *bi = bufs + 3 * op[F_IN], *bo = bufs + 3 * op[F_OUT];
