@@ -320,9 +320,11 @@ class LeanDenoiser(nn.Module):
         weights = [blk.film_weights() for blk in self.blocks]
         self.register_buffer("film_weight", torch.cat([w for w, _ in weights]))
         self.register_buffer("film_bias", torch.cat([b for _, b in weights]))
-        #: the steps' part of `film_table`, per schedule (its timesteps)
+        #: `film_table` in two parts: the steps' (per schedule, kept by its timesteps) and the
+        #: features' weight, contiguous so that the product takes torch's fast path
         self._step_rows: dict[tuple, torch.Tensor] = {}
-        self._obs_weight: torch.Tensor | None = None
+        self._step_dim = int(self.step_encoder[-1].out_features)
+        self._obs_weight = self.film_weight[:, self._step_dim :].contiguous()
         self.requires_grad_(False)
 
     @staticmethod
@@ -353,15 +355,12 @@ class LeanDenoiser(nn.Module):
         all of them are one matrix product, and it splits into a part of the steps alone
         (computed once per schedule and kept) plus one of the features (once per window).
         """
-        d = int(self.step_encoder[-1].out_features)
         key = tuple(timesteps.tolist())
         steps = self._step_rows.get(key)
         if steps is None:
             emb = F.mish(self.step_encoder(timesteps))
-            steps = F.linear(emb, self.film_weight[:, :d], self.film_bias)
+            steps = F.linear(emb, self.film_weight[:, : self._step_dim], self.film_bias)
             self._step_rows[key] = steps
-        if self._obs_weight is None:  # contiguous, so the product takes torch's fast path
-            self._obs_weight = self.film_weight[:, d:].contiguous()
         obs = F.linear(F.mish(obs_feature), self._obs_weight)
         return steps[:, None, :] + obs[None, :, :]
 
@@ -770,8 +769,14 @@ class FastSampler:
             policy.check_prev_action(prev_action, b)
             net, run = self.full, self._run_full
             prev_norm = policy.action_normalizer.normalize(prev_action.float())
-            encode = getattr(run, "control_input", net.control_input)  # the native step's own
-            control = encode(prev_norm).repeat_interleave(num_samples, 0).contiguous()
+            if hasattr(run, "control_input"):
+                # the native step's own encoder: a (B, A, W) view of (B, W, A), the layout its
+                # steps read, repeated in that layout so that no step has to copy it
+                control = run.control_input(prev_norm).transpose(1, 2)
+                control = control.repeat_interleave(num_samples, 0).transpose(1, 2)
+            else:
+                control = net.control_input(prev_norm).repeat_interleave(num_samples, 0)
+                control = control.contiguous()
         table = self.table(sampler, steps)
         films = net.film_table(table.timesteps, feature).repeat_interleave(num_samples, 1)
         shape = (b * num_samples, cfg.window, cfg.action_dim)

@@ -351,11 +351,10 @@ class NativeStep:
         self.with_control = net.prev_encoder is not None
         half, lanes = bool(self.lib.dc_half_weights()), int(self.lib.dc_lanes())
         prog = _Program(half, lanes)
-        offsets, at = {}, 0
+        films, at = {}, 0  # each block's offset in the FiLM row
         for blk in net.blocks:
-            offsets[id(blk)] = at
+            films[id(blk)] = at
             at += blk.film_size
-        films = offsets
 
         def block(blk, src):
             return prog.res_block(blk, src, films[id(blk)])

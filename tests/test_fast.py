@@ -17,7 +17,7 @@ from policy.checkpoint import load_checkpoint
 from policy.diff_control import DiffControlPolicy
 from policy.errors import ConfigError
 from policy.runner import WindowExecutor
-from tests.policy_helpers import tiny_policy
+from tests.policy_helpers import TINY_UNET, tiny_policy
 
 # Raw action units of the duck task are metres and radians; 1e-4 is far below any effect.
 ATOL = 1e-4
@@ -271,7 +271,7 @@ needs_cc = pytest.mark.skipif(native.compiler() is None, reason="needs a C compi
 def test_native_step_is_the_lean_step(tmp_path, method, film_scale, a):
     """One step, random inputs at batch 3, against the restructured network in torch: both
     FiLM forms, a previous window, an action size that is not a multiple of 8."""
-    options = {"unet": {**TINY, "film_scale": film_scale}}
+    options = {"unet": {**TINY_UNET, "film_scale": film_scale}}
     base = tiny_policy(seed=5, action_dim=a, method_options=options)
     policy = DiffControlPolicy.from_base(base) if method == "diff_control" else base
     if method == "diff_control":  # zero convolutions that are not zero, so the copy counts
@@ -301,9 +301,6 @@ def test_native_step_is_the_lean_step(tmp_path, method, film_scale, a):
         torch.testing.assert_close(
             step.control_input(prev), net.control_input(prev), atol=1e-5, rtol=0
         )
-
-
-TINY = {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 8, "step_embed_dim": 16}
 
 
 @needs_cc
