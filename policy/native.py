@@ -342,14 +342,16 @@ class NativeStep:
     `control_input` is `LeanDenoiser.control_input` compiled too.
     """
 
-    def __init__(self, net, cache_dir: Path) -> None:
+    def __init__(self, net, cache_dir: Path, half: bool = True) -> None:
+        """`half`: read weights as float16 where that is exact (False: float32 tables, for
+        scripts/bench_native_step.py's comparison)."""
         if net.stacked:
             raise ConfigError("the native backend runs the unstacked network (stack=False)")
         self.lib = load_library(cache_dir)
         self.window, self.action_dim = net.window, net.action_dim
         self.film_size = int(net.film_size)
         self.with_control = net.prev_encoder is not None
-        half, lanes = bool(self.lib.dc_half_weights()), int(self.lib.dc_lanes())
+        half, lanes = half and bool(self.lib.dc_half_weights()), int(self.lib.dc_lanes())
         prog = _Program(half, lanes)
         films, at = {}, 0  # each block's offset in the FiLM row
         for blk in net.blocks:
