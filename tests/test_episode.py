@@ -395,13 +395,13 @@ def test_move_duck_moves_the_duck_in_the_water_at_its_step():
     try:
         track: dict[int, np.ndarray] = {}
 
-        def run(seed: int) -> dict[int, np.ndarray]:
+        def run(seed: int, move: bool = True) -> dict[int, np.ndarray]:
             track.clear()
             episode = Episode(
                 env,
                 PolicyDriver(WindowExecutor(arm_policy("diffusion_policy"), seed=0)),
                 seed=seed,
-                perturbations=[MoveDuck(at=20)],
+                perturbations=[MoveDuck(at=20)] if move else [],
                 observer=lambda e: track.__setitem__(e.step, e.info["duck_pos"].copy()),
             )
             while episode.steps < 22:
@@ -409,10 +409,13 @@ def test_move_duck_moves_the_duck_in_the_water_at_its_step():
             return dict(track)
 
         a = run(10_000)
-        # info is measured at the end of a step's physics: the move after step 20 shows at 21
-        jump = 100 * np.linalg.norm((a[21] - a[20])[:2])
-        drift = 100 * np.linalg.norm((a[19] - a[18])[:2])
-        assert 7.0 <= jump <= 13.0 and drift < 1.0
+        still = run(10_000, move=False)  # the same episode without the move
+        # info is measured at the end of a step's physics: the move after step 20 shows at 21,
+        # and nothing but the move parts the two episodes (the water and the arm's wake move the
+        # duck too, by an amount that differs between CPUs, so it is compared, not bounded)
+        np.testing.assert_allclose(a[20], still[20])
+        moved = 100 * np.linalg.norm((a[21] - still[21])[:2])
+        assert 7.0 <= moved <= 13.0, moved
         # the same seed moves it the same way; another seed elsewhere
         np.testing.assert_allclose(run(10_000)[21], a[21])
         assert np.linalg.norm(run(10_001)[21] - a[21]) > 0.01
