@@ -933,7 +933,13 @@ def test_the_world_keeps_real_time_while_a_slow_policy_samples():
             return self.policy.sample(*args, **kwargs)
 
     def slow_loader(task, method, device="cpu"):
-        policy = tiny_executor(task, method, device).policy
+        import torch
+
+        # Fixed weights: about one untrained policy in 24 knocks the duck out of the tank
+        # before the fourth replan, which ends the episode (seen once in CI, 2026-12-21)
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            policy = tiny_executor(task, method, device).policy
         return WindowExecutor(policy, device=device, seed=0, sampler=Slow(policy))
 
     factors = {}
@@ -947,7 +953,14 @@ def test_the_world_keeps_real_time_while_a_slow_policy_samples():
             session.set_options(num_samples=1, compare=False)
             session.request_run("diff_control", "scoop the duck out of the water", np.zeros(384))
             session.sync()
-            wait_for(lambda s=session: s.frame.replans >= 4, timeout=60, what="4 replans")
+            try:
+                wait_for(lambda s=session: s.frame.replans >= 4, timeout=60, what="4 replans")
+            except AssertionError:  # once under load in CI (2026-12-21): say where it stood
+                f = session.frame
+                raise AssertionError(
+                    f"timed out waiting for 4 replans (asynchronous={asynchronous}): "
+                    f"{f.replans} replans, status {f.status!r}, message {f.message!r}"
+                ) from None
             frame = session.sync()
             factors[asynchronous] = frame.realtime_factor
             assert frame.asynchronous == asynchronous
