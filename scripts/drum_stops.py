@@ -74,7 +74,7 @@ def main() -> int:
         z: list[float] = []
         replans: list[tuple[int, bool, bool]] = []
 
-        def observe(event) -> None:
+        def observe(event, z=z, replans=replans) -> None:
             if event.action is not None:
                 z.append(float(event.action[2]))
             plan = event.plan
@@ -89,7 +89,9 @@ def main() -> int:
         pairs[(commanded_strikes(np.asarray(z), contact), hits)] += 1
         if hits < args.count:
             stop = None if hits == 0 else first_stop(replans, args.count)
-            stops[{None: "no hit or no stop found", True: "held a strike", False: "hover only"}[stop]] += 1
+            stops[
+                {None: "no hit or no stop found", True: "held a strike", False: "hover only"}[stop]
+            ] += 1
     env.close()
     print(f"N = {args.count}, {args.trials} trials, {args.checkpoint}")
     print("(commanded strikes, registered hits): trials", dict(sorted(pairs.items())))

@@ -33,6 +33,9 @@ def test_first_stop_reads_the_previous_window_of_the_first_strikeless_plan_after
     m = _module()
     # (hits, previous window strikes, new window strikes); asked for 5
     before_any_hit = (0, False, False)  # the approach: not a stop
-    assert m.first_stop([before_any_hit, (1, False, True), (3, True, False), (3, False, False)], 5) is True
+    assert (
+        m.first_stop([before_any_hit, (1, False, True), (3, True, False), (3, False, False)], 5)
+        is True
+    )
     assert m.first_stop([(0, True, True), (2, False, False)], 5) is False
     assert m.first_stop([(0, False, True), (2, True, True), (5, True, False)], 5) is None  # done
