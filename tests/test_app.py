@@ -30,6 +30,8 @@ CLI = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(mai
 
 def tiny_executor(task: str, method: str, device: str = "cpu"):
     """An untrained, very small policy of the real classes behind the real executor."""
+    import torch
+
     from policy.config import PolicyConfig
     from policy.registry import build_policy
     from policy.runner import WindowExecutor
@@ -61,7 +63,11 @@ def tiny_executor(task: str, method: str, device: str = "cpu"):
         )
         rng = np.random.default_rng(0)
         values = np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]) + 0.05 * rng.normal(size=(64, 7))
-    policy = build_policy(config)
+    # Fixed weights: about one untrained duck policy in 24 knocks the duck out of the tank
+    # within a few replans, which ends the episode a test waits in (CI, 2026-12-21)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        policy = build_policy(config)
     policy.fit_normalizers(values, values)
     return WindowExecutor(policy, device=device, seed=0)
 
@@ -933,13 +939,7 @@ def test_the_world_keeps_real_time_while_a_slow_policy_samples():
             return self.policy.sample(*args, **kwargs)
 
     def slow_loader(task, method, device="cpu"):
-        import torch
-
-        # Fixed weights: about one untrained policy in 24 knocks the duck out of the tank
-        # before the fourth replan, which ends the episode (seen once in CI, 2026-12-21)
-        with torch.random.fork_rng():
-            torch.manual_seed(0)
-            policy = tiny_executor(task, method, device).policy
+        policy = tiny_executor(task, method, device).policy
         return WindowExecutor(policy, device=device, seed=0, sampler=Slow(policy))
 
     factors = {}
