@@ -75,7 +75,9 @@ def robot_dataset(
         raise DatasetError(f"The dataset at {data} has no meta/instruction.")
     tc = task_config(task)
     image_size = int(buf["image"].shape[1])
-    lang = TextEncoder().encode([str(s) for s in buf["instruction"]])
+    encoder = TextEncoder()
+    instructions = [str(s) for s in buf["instruction"]]
+    lang = encoder.encode(instructions)
     config = PolicyConfig(
         method=method,
         task=task,
@@ -102,7 +104,31 @@ def robot_dataset(
         occluded=buf.get("occluded"),
         augment=_occlusion_augment(preset(task, method).occlusion_swap, buf),
     )
+    if preset(task, method).resample_phrasings:
+        _resample_phrasings(dataset, task, instructions, encoder)
     return config, dataset
+
+
+def _resample_phrasings(dataset, task: str, instructions: list[str], encoder) -> None:
+    """Let each training window draw its instruction from the training phrasings that mean
+    what its episode's recorded instruction means (`WindowDataset.resample_lang`)."""
+    from policy.errors import DatasetError
+
+    if task != "drum":
+        raise DatasetError(f"Task {task!r} has no paraphrase sets to resample instructions from.")
+    from scenes.drum_instructions import CountError, paraphrases
+
+    choices_text = []
+    for e, text in enumerate(instructions):
+        try:
+            choices_text.append(paraphrases(text))
+        except CountError as exc:
+            raise DatasetError(f"Episode {e}'s instruction cannot be resampled: {exc}") from None
+    bank_text = sorted({t for choices in choices_text for t in choices})
+    row = {t: i for i, t in enumerate(bank_text)}
+    dataset.resample_lang(
+        encoder.encode(bank_text), [[row[t] for t in choices] for choices in choices_text]
+    )
 
 
 def _has_occluded(data: str) -> bool:

@@ -39,6 +39,9 @@ class Preset:
             blocked frame (`policy.augment.OcclusionAugment`); 0 for none.
         transition_steps: Diff-Control only: the steps of its stage two (the transition
             model), if not `steps`.
+        resample_phrasings: each training window's instruction is drawn afresh from the
+            training phrasings that mean the same (`app.datasets`; the drum's
+            `scenes.drum_instructions.paraphrases`) instead of its episode's recorded one.
     """
 
     steps: int
@@ -49,6 +52,7 @@ class Preset:
     vision_width: int = VISION_WIDTH
     occlusion_swap: float = 0.0
     transition_steps: int | None = None
+    resample_phrasings: bool = False
 
     def train_settings(self) -> dict[str, Any]:
         """steps, batch_size, lr, warmup_steps as `TrainConfig` keywords."""
@@ -102,4 +106,8 @@ def method_options(task: str, method: str) -> Any:
 
 def transition_options(task: str) -> dict[str, Any]:
     """Diff-Control's own options for its stage two (`DiffControlPolicy.from_base`)."""
-    return {"blind_transition_prob": preset(task, "diff_control").options.blind_transition_prob}
+    options = preset(task, "diff_control").options
+    return {
+        "blind_transition_prob": options.blind_transition_prob,
+        "prev_noise": options.prev_noise,
+    }

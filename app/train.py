@@ -49,6 +49,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "Diff-Control's transition model conditions on; 1 <= h <= W; the checkpoint's config "
         "records it (Diff-Control on a --base defaults to the base's)",
     )
+    p.add_argument(
+        "--prev-noise",
+        type=float,
+        metavar="STD",
+        help="diff_control only: standard deviation of the noise added to the transition "
+        "model's training previous windows, in normalised units (default: the task's preset; "
+        "0 trains as the paper does)",
+    )
     p.add_argument("--steps", type=int, help="optimiser steps (default: the task's preset)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
@@ -126,6 +134,10 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(
             f"--blind-transition-prob should be in [0, 1). Got {args.blind_transition_prob}."
         )
+    if args.prev_noise is not None and args.method != "diff_control":
+        raise CliError("--prev-noise only applies to --method diff_control.")
+    if args.prev_noise is not None and not 0 <= args.prev_noise < 1:
+        raise CliError(f"--prev-noise should be in [0, 1). Got {args.prev_noise}.")
     device = resolve_device(args.device)
     rank, _ = distributed_context(device)
     out = Path(args.out)
@@ -179,6 +191,8 @@ def run(args: argparse.Namespace) -> int:
         options = transition_options(args.task)
         if args.blind_transition_prob is not None:
             options["blind_transition_prob"] = args.blind_transition_prob
+        if args.prev_noise is not None:
+            options["prev_noise"] = args.prev_noise
         policy = DiffControlPolicy.from_base(base.cpu(), **options)
         # h is not part of the networks: the transition model is trained, and evaluated, with
         # the offset this run's windows are cut with
@@ -187,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
         )
         _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
         meta = {"base_checkpoint": str(args.base or out / "base"), **data_meta}
+        meta["image_features_cached"] = _cache_frozen_features(policy, dataset, rank)
         stage_two = preset(args.task, args.method).transition_steps
         if stage_two is not None and args.steps is None:  # --steps sets both stages
             train_cfg = dataclasses.replace(train_cfg, steps=stage_two)
@@ -207,6 +222,30 @@ def run(args: argparse.Namespace) -> int:
     )
     _say(rank, f"done: {summary['step']} steps, loss {summary['loss']:.4f}, checkpoint {out}")
     return 0
+
+
+def _cache_frozen_features(policy, dataset, rank: int) -> bool:
+    """Stage two's base is frozen, so its image features of every frame can be computed once
+    instead of at every step (about a third of a step on the CPU). Not where batches swap
+    frames (the blocked view: an augment, or blind transition training). Returns whether
+    the features were cached."""
+    vision = policy.obs_encoder.vision
+    if (
+        vision is None
+        or dataset.image is None
+        or dataset.augment is not None
+        or policy.options.blind_transition_prob > 0
+        or any(p.requires_grad for p in vision.parameters())
+    ):
+        return False
+    from tqdm.auto import tqdm
+
+    with tqdm(
+        total=len(dataset.image), desc="image features", unit="frame", disable=rank != 0
+    ) as bar:
+        vision.eval()
+        dataset.cache_image_features(vision, progress=lambda done: bar.update(done - bar.n))
+    return True
 
 
 def _train_config(args):

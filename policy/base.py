@@ -7,6 +7,8 @@ Tensors crossing this interface (B = batch, W = window, A = action_dim, S = stat
   steps earlier (only methods with history read it).
 - ``batch["state"]``: (B, S) float, raw units: the low-dimensional observation.
 - ``batch["image"]``: (B, 3, H, H) float in [0, 1]: the camera frame, if the config has one.
+  A training batch may carry ``batch["image_feature"]`` (B, F) instead: the frame already
+  through this policy's own frozen image encoder (`WindowDataset.cache_image_features`).
 - ``batch["lang"]``: (B, L) float: the frozen sentence embedding, if the config has one.
 - ``batch["target_pos"]``, ``batch["ee_pos"]``: (B, 3) float, auxiliary labels that ModAttn
   supervises (optional for every other method).
@@ -144,7 +146,9 @@ class Policy(nn.Module, ABC):
                 sizes.append(_expect(batch, "prev_action", (cfg.window, cfg.action_dim)))
         if cfg.state_dim > 0:
             sizes.append(_expect(batch, "state", (cfg.state_dim,)))
-        if cfg.image_size is not None:
+        if cfg.image_size is not None and "image_feature" in batch:
+            sizes.append(_expect(batch, "image_feature", (cfg.image_features,)))
+        elif cfg.image_size is not None:
             sizes.append(_expect(batch, "image", (3, cfg.image_size, cfg.image_size)))
         if cfg.lang_dim is not None:
             sizes.append(_expect(batch, "lang", (cfg.lang_dim,)))

@@ -131,6 +131,72 @@ class WindowDataset:
                 )
         self.indices = torch.from_numpy(steps)
         self.fingerprint = _fingerprint(action, ends)
+        self.image_feature: torch.Tensor | None = None
+        self.lang_bank: torch.Tensor | None = None
+        self.lang_choices: torch.Tensor | None = None
+        self.lang_choice_counts: torch.Tensor | None = None
+
+    def resample_lang(self, bank: np.ndarray, choices: list[list[int]]) -> None:
+        """Draw each window's instruction embedding afresh from its episode's choices.
+
+        Args:
+            bank: (M, L) sentence embeddings.
+            choices: per episode, the rows of `bank` that mean what its recorded instruction
+                means (e.g. the training phrasings of its drum count); one is drawn per window
+                and batch, from torch's global generator (which training seeds and resume
+                restores).
+        """
+        bank = np.asarray(bank, dtype=np.float32)
+        if self.lang is None:
+            raise DatasetError("This dataset has no instruction embeddings to resample.")
+        if bank.ndim != 2 or bank.shape[1] != self.lang.shape[1]:
+            raise DatasetError(
+                f"The phrasing bank should be (M, {self.lang.shape[1]}). Got {bank.shape}."
+            )
+        if len(choices) != len(self.episode_ends) or any(len(c) == 0 for c in choices):
+            raise DatasetError(
+                f"Every one of the {len(self.episode_ends)} episodes needs at least one phrasing."
+            )
+        if any(not 0 <= i < len(bank) for c in choices for i in c):
+            raise DatasetError(f"A phrasing index is outside the bank of {len(bank)}.")
+        width = max(len(c) for c in choices)
+        table = torch.zeros((len(choices), width), dtype=torch.long)
+        for e, c in enumerate(choices):
+            table[e, : len(c)] = torch.as_tensor(c, dtype=torch.long)
+        self.lang_bank = torch.from_numpy(bank)
+        self.lang_choices = table
+        self.lang_choice_counts = torch.as_tensor([len(c) for c in choices], dtype=torch.long)
+
+    @torch.no_grad()
+    def cache_image_features(self, encode, batch_size: int = 256, progress=None) -> None:
+        """Run every frame through `encode` once; batches then carry ``image_feature``
+        (B, F) in place of ``image``.
+
+        Only for an image encoder that does not train (Diff-Control's stage two, whose base is
+        frozen) and for batches nobody changes afterwards: a dataset with an `augment` (which
+        swaps frames) is refused.
+
+        Args:
+            encode: (B, 3, H, H) float in [0, 1] -> (B, F) features.
+            progress: called with the number of frames done after each chunk, or None.
+        """
+        if self.image is None:
+            raise DatasetError("This dataset has no images to encode.")
+        if self.augment is not None:
+            raise DatasetError(
+                "Image features cannot be cached for a dataset whose batches are augmented "
+                "(the augmentation changes the frames)."
+            )
+        parts = []
+        for i in range(0, len(self.image), batch_size):
+            frames = self.image[i : i + batch_size].permute(0, 3, 1, 2).float().div_(255.0)
+            parts.append(encode(frames).float().cpu())
+            if progress is not None:
+                progress(min(i + batch_size, len(self.image)))
+        feature = torch.cat(parts)
+        if feature.ndim != 2 or len(feature) != len(self.image):
+            raise DatasetError(f"`encode` returned {tuple(feature.shape)}, not (N, F).")
+        self.image_feature = feature
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -150,9 +216,15 @@ class WindowDataset:
         }
         if self.state is not None:
             out["state"] = self.state[t]
-        if self.image is not None:
+        if self.image_feature is not None:
+            out["image_feature"] = self.image_feature[t]
+        elif self.image is not None:
             out["image"] = self.image[t].permute(0, 3, 1, 2).float().div_(255.0)
-        if self.lang is not None:
+        if self.lang_bank is not None:
+            episode = self.episode_of_step[t]
+            pick = (torch.rand(len(t)) * self.lang_choice_counts[episode]).long()
+            out["lang"] = self.lang_bank[self.lang_choices[episode, pick]]
+        elif self.lang is not None:
             out["lang"] = self.lang[self.episode_of_step[t]]
         if self.target_pos is not None:
             out["target_pos"] = self.target_pos[t]

@@ -17,6 +17,13 @@ where the scoop was going is the previous window, so the transition model learns
 task on from it: the "internal action transition that maintains a stateful behaviour" of the
 paper, made to hold when the camera is blocked. 0 (the default, and what checkpoints made
 before the option read as) trains as the paper does.
+
+Previous-window noise (`DiffControlOptions.prev_noise`, also this project's addition): while
+the transition model trains, Gaussian noise of this standard deviation (in the normalised
+[-1, 1] units) is added to the previous window. At run time the previous window is the policy's
+own earlier sample, never quite a demonstration's; the noise trains the transition model on
+previous windows that differ from the demonstrations' as its own do. 0 (the default) trains
+as the paper does.
 """
 
 from __future__ import annotations
@@ -42,9 +49,12 @@ class DiffControlOptions(DiffusionOptions):
             the blocked view (a frame the batch holds with ``occluded`` True) in place of its
             own frame. 0 is the paper's training; batches without a blocked frame are left as
             they are.
+        prev_noise: standard deviation of the Gaussian noise added to the previous window,
+            in normalised units, while the transition model trains; 0 for none (the paper).
     """
 
     blind_transition_prob: float = 0.0
+    prev_noise: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -52,6 +62,10 @@ class DiffControlOptions(DiffusionOptions):
             raise ConfigError(
                 "`blind_transition_prob` should be in [0, 1). "
                 f"Got blind_transition_prob={self.blind_transition_prob}."
+            )
+        if not 0.0 <= self.prev_noise < 1.0:
+            raise ConfigError(
+                f"`prev_noise` should be in [0, 1). Got prev_noise={self.prev_noise}."
             )
 
 
@@ -95,6 +109,10 @@ class DiffControlPolicy(DiffusionPolicy):
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         if self.training:
             batch = blind_rows(batch, self.options.blind_transition_prob)
+            if self.options.prev_noise > 0 and "prev_action" in batch:
+                prev = self.action_normalizer.normalize(batch["prev_action"])
+                prev = prev + self.options.prev_noise * torch.randn_like(prev)
+                batch = {**batch, "prev_action": self.action_normalizer.unnormalize(prev)}
         return super().compute_loss(batch)
 
     def control(

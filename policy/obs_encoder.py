@@ -39,11 +39,17 @@ class ObservationEncoder(nn.Module):
     def forward(
         self, obs: dict[str, torch.Tensor], state_norm: torch.Tensor | None
     ) -> torch.Tensor:
-        """state_norm: (B, S) the already normalised state, or None when S = 0."""
+        """state_norm: (B, S) the already normalised state, or None when S = 0.
+
+        ``obs["image_feature"]``, where present, stands for ``self.vision(obs["image"])``
+        computed beforehand (a frozen encoder's features, cached for training).
+        """
         parts = []
         if state_norm is not None:
             parts.append(state_norm)
-        if self.vision is not None:
+        if self.vision is not None and "image_feature" in obs:
+            parts.append(obs["image_feature"])
+        elif self.vision is not None:
             parts.append(self.vision(obs["image"]))
         if self.lang is not None:
             parts.append(self.lang(obs["lang"]))

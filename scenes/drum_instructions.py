@@ -90,6 +90,75 @@ TRAINING_INSTRUCTIONS: dict[int, tuple[str, ...]] = {
     ),
 }
 
+# More training phrasings, never recorded with a demonstration: a training run that resamples
+# instructions (`app.presets.Preset.resample_phrasings`) draws each window's instruction from
+# its count's `TRAINING_INSTRUCTIONS` and these. They vary the sentence's shape the way people
+# do (the count first, the verb last, a request, no verb at all) so that the policy learns the
+# count rather than ten sentences; none of them is a held-out phrasing or its shape
+# (tests/test_drum_count.py).
+EXTRA_TRAINING_INSTRUCTIONS: dict[int, tuple[str, ...]] = {
+    1: (
+        "please hit the drum one time",
+        "one beat on the drum and then wait",
+        "drum it once",
+        "I want 1 strike on the drum",
+        "make the drum sound once",
+        "tap it once and stop there",
+        "1 tap of the stick on the drum",
+        "strike one beat, then pause",
+        "the drum needs one hit",
+        "hit 1 time and then rest the stick",
+    ),
+    2: (
+        "please hit the drum two times",
+        "two beats on the drum and then wait",
+        "drum it twice",
+        "I want 2 strikes on the drum",
+        "make the drum sound twice",
+        "tap it two times and stop there",
+        "2 taps of the stick on the drum",
+        "strike two beats, then pause",
+        "the drum needs two hits",
+        "hit 2 times and then rest the stick",
+    ),
+    3: (
+        "please hit the drum three times",
+        "three beats on the drum and then wait",
+        "drum it thrice",
+        "I want 3 strikes on the drum",
+        "make the drum sound three times",
+        "tap it 3 times and stop there",
+        "3 taps of the stick on the drum",
+        "strike three beats, then pause",
+        "the drum needs three hits",
+        "hit 3 times and then rest the stick",
+    ),
+    4: (
+        "please hit the drum four times",
+        "four beats on the drum and then wait",
+        "drum it 4 times",
+        "I want four strikes on the drum",
+        "make the drum sound four times",
+        "tap it 4 times and stop there",
+        "4 taps of the stick on the drum",
+        "strike four beats, then pause",
+        "the drum needs 4 hits",
+        "hit four times and then rest the stick",
+    ),
+    5: (
+        "please hit the drum five times",
+        "five beats on the drum and then wait",
+        "drum it 5 times",
+        "I want five strikes on the drum",
+        "make the drum sound five times",
+        "tap it 5 times and stop there",
+        "5 taps of the stick on the drum",
+        "strike five beats, then pause",
+        "the drum needs 5 hits",
+        "hit five times and then rest the stick",
+    ),
+}
+
 # Never used to record a demonstration: other verbs and sentence shapes, words and digits.
 HELD_OUT_INSTRUCTIONS: dict[int, tuple[str, ...]] = {
     1: (
@@ -201,3 +270,11 @@ def check_count(count: object) -> int:
 def training_instructions() -> tuple[str, ...]:
     """Every count's training paraphrases, count by count (1 .. 5)."""
     return tuple(text for n in COUNTS for text in TRAINING_INSTRUCTIONS[n])
+
+
+def paraphrases(instruction: str) -> tuple[str, ...]:
+    """The training phrasings that ask for the same count as `instruction`: its count's
+    `TRAINING_INSTRUCTIONS` and `EXTRA_TRAINING_INSTRUCTIONS`. Raises `CountError` if the
+    count cannot be read."""
+    n = parse_hit_count(instruction)
+    return TRAINING_INSTRUCTIONS[n] + EXTRA_TRAINING_INSTRUCTIONS[n]

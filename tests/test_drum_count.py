@@ -16,9 +16,11 @@ from scenes.dataset import collect
 from scenes.drum_instructions import (
     COUNTS,
     DEFAULT_COUNT,
+    EXTRA_TRAINING_INSTRUCTIONS,
     HELD_OUT_INSTRUCTIONS,
     TRAINING_INSTRUCTIONS,
     CountError,
+    paraphrases,
     parse_hit_count,
     training_instructions,
 )
@@ -60,6 +62,23 @@ def test_at_least_eight_training_paraphrases_per_count_and_none_held_out_is_trai
     # from before counts existed; the held-out set has "3")
     for count in (1, 2, 4, 5):
         assert any(str(count) in t for t in TRAINING_INSTRUCTIONS[count])
+
+
+def test_the_extra_training_phrasings_name_their_count_and_share_nothing_held_out():
+    held_out = {t for n in COUNTS for t in HELD_OUT_INSTRUCTIONS[n]}
+    for count in COUNTS:
+        extra = EXTRA_TRAINING_INSTRUCTIONS[count]
+        assert len(set(extra)) >= 8
+        assert all(parse_hit_count(t) == count for t in extra)
+        assert not set(extra) & held_out and not set(extra) & set(TRAINING_INSTRUCTIONS[count])
+        # nor the held-out set's verbs and sentence shapes
+        for text in extra:
+            assert not any(
+                w in text for w in ("bang", "whack", "use the stick", "on the drum, then")
+            )
+        assert paraphrases(extra[0]) == TRAINING_INSTRUCTIONS[count] + extra
+    with pytest.raises(CountError):
+        paraphrases("hit the drum")
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,193 @@
+"""What Diff-Control's stage two can train with besides the paper's recipe: image features of
+the frozen base computed once, instructions resampled from their count's training phrasings,
+and noise on the previous window (issue 14)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from policy.augment import OcclusionAugment
+from policy.dataset import WindowDataset
+from policy.diff_control import DiffControlOptions, DiffControlPolicy
+from policy.errors import ConfigError, DatasetError
+from tests.policy_helpers import random_batch, tiny_policy
+
+SIDE = 32
+
+
+def image_dataset(n_per_episode=(12, 9), lang_dim=4, augment=None):
+    rng = np.random.default_rng(0)
+    n = sum(n_per_episode)
+    return WindowDataset(
+        rng.normal(size=(n, 2)).astype(np.float32),
+        np.cumsum(n_per_episode),
+        window=8,
+        execution_horizon=4,
+        state=rng.normal(size=(n, 3)).astype(np.float32),
+        image=rng.integers(0, 256, size=(n, SIDE, SIDE, 3), dtype=np.uint8),
+        episode_lang=np.eye(len(n_per_episode), lang_dim, dtype=np.float32),
+        augment=augment,
+    )
+
+
+@pytest.fixture
+def base():
+    policy = tiny_policy(
+        "diffusion_policy", seed=1, action_dim=2, state_dim=3, image_size=SIDE, vision_width=8
+    )
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return policy
+
+
+# ---- image features computed once ----------------------------------------------------------
+
+
+def test_cached_features_are_the_frozen_encoders_and_give_the_same_loss(base):
+    dc = DiffControlPolicy.from_base(base)
+    ds = image_dataset()
+    rows = torch.arange(len(ds))
+    with_images = ds.batch(rows)
+    ds.cache_image_features(dc.obs_encoder.vision, batch_size=5)
+    cached = ds.batch(rows)
+    assert "image" not in cached and cached["image_feature"].shape == (len(ds), 64)
+    with torch.no_grad():
+        assert torch.allclose(
+            cached["image_feature"], dc.obs_encoder.vision(with_images["image"]), atol=1e-5
+        )
+    torch.manual_seed(3)
+    loss_images = dc.compute_loss(with_images)
+    torch.manual_seed(3)
+    loss_cached = dc.compute_loss(cached)
+    assert torch.allclose(loss_images, loss_cached, atol=1e-6)
+
+
+def test_features_are_not_cached_where_batches_swap_frames():
+    frames = torch.rand(2, 3, SIDE, SIDE)
+    ds = image_dataset(augment=OcclusionAugment(frames, 0.5))
+    with pytest.raises(DatasetError, match="augmented"):
+        ds.cache_image_features(lambda x: x.mean((2, 3)))
+
+
+def test_a_feature_batch_of_the_wrong_width_is_refused(base):
+    batch = random_batch(base.config, batch=3)
+    batch["image_feature"] = torch.zeros(3, 5)
+    with pytest.raises(ConfigError, match="image_feature"):
+        base.compute_loss(batch)
+
+
+def test_stage_two_caches_only_a_frozen_encoder_whose_frames_stay_as_they_are(base):
+    from app.train import _cache_frozen_features
+
+    dc = DiffControlPolicy.from_base(base)
+    assert _cache_frozen_features(dc, image_dataset(), rank=1)
+    frames = torch.rand(2, 3, SIDE, SIDE)
+    assert not _cache_frozen_features(
+        dc, image_dataset(augment=OcclusionAugment(frames, 0.5)), rank=1
+    )
+    blind = DiffControlPolicy.from_base(base, blind_transition_prob=0.5)
+    ds = image_dataset()
+    assert not _cache_frozen_features(blind, ds, rank=1) and ds.image_feature is None
+    for p in dc.obs_encoder.vision.parameters():  # an encoder that trains
+        p.requires_grad_(True)
+    assert not _cache_frozen_features(dc, image_dataset(), rank=1)
+
+
+# ---- instructions resampled from their meaning's phrasings ----------------------------------
+
+
+def test_each_window_draws_its_instruction_from_its_own_episodes_choices():
+    ds = image_dataset(lang_dim=3)
+    bank = np.arange(12, dtype=np.float32).reshape(4, 3)
+    ds.resample_lang(bank, [[0, 2], [1, 3, 3]])
+    torch.manual_seed(0)
+    seen = {0: set(), 1: set()}
+    for _ in range(30):
+        rows = torch.arange(len(ds))
+        batch = ds.batch(rows)
+        episode = ds.episode_of_step[ds.indices[rows]]
+        for e, lang in zip(episode.tolist(), batch["lang"], strict=True):
+            seen[e].add(int(lang[0].item()) // 3)
+    assert seen == {0: {0, 2}, 1: {1, 3}}
+
+
+@pytest.mark.parametrize(
+    "bank,choices,match",
+    [
+        (np.zeros((4, 2)), [[0], [1]], "bank"),
+        (np.zeros((4, 3)), [[0]], "at least one"),
+        (np.zeros((4, 3)), [[0], []], "at least one"),
+        (np.zeros((4, 3)), [[0], [4]], "outside"),
+    ],
+)
+def test_a_bad_phrasing_bank_is_refused(bank, choices, match):
+    with pytest.raises(DatasetError, match=match):
+        image_dataset(lang_dim=3).resample_lang(bank, choices)
+
+
+def test_the_drum_resamples_each_count_from_its_training_phrasings_only():
+    from app.datasets import _resample_phrasings
+    from scenes.drum_instructions import (
+        EXTRA_TRAINING_INSTRUCTIONS,
+        HELD_OUT_INSTRUCTIONS,
+        TRAINING_INSTRUCTIONS,
+    )
+
+    class Words:
+        """A stand-in sentence encoder: row i of the bank is the sentence's index."""
+
+        def __init__(self):
+            self.texts = []
+
+        def encode(self, texts):
+            self.texts = list(texts)
+            return np.arange(len(texts), dtype=np.float32)[:, None].repeat(4, 1)
+
+    ds = image_dataset(lang_dim=4)
+    words = Words()
+    _resample_phrasings(ds, "drum", ["hit the drum twice", "strike it 4 times"], words)
+    assert not set(words.texts) & {t for ts in HELD_OUT_INSTRUCTIONS.values() for t in ts}
+    torch.manual_seed(0)
+    drawn = {0: set(), 1: set()}
+    for _ in range(60):
+        rows = torch.arange(len(ds))
+        episode = ds.episode_of_step[ds.indices[rows]]
+        for e, lang in zip(episode.tolist(), ds.batch(rows)["lang"], strict=True):
+            drawn[e].add(words.texts[int(lang[0])])
+    assert drawn[0] == set(TRAINING_INSTRUCTIONS[2] + EXTRA_TRAINING_INSTRUCTIONS[2])
+    assert drawn[1] == set(TRAINING_INSTRUCTIONS[4] + EXTRA_TRAINING_INSTRUCTIONS[4])
+    with pytest.raises(DatasetError, match="no paraphrase"):
+        _resample_phrasings(image_dataset(), "duck", ["scoop the duck", "x"], words)
+    with pytest.raises(DatasetError, match="Episode 1"):
+        _resample_phrasings(image_dataset(), "drum", ["hit the drum once", "hit it"], words)
+
+
+# ---- noise on the previous window -----------------------------------------------------------
+
+
+def test_previous_window_noise_changes_training_only(base):
+    plain = DiffControlPolicy.from_base(base)
+    noisy = DiffControlPolicy.from_base(base, prev_noise=0.3)
+    with torch.no_grad():  # a transition model that reads its previous window
+        for p in [*plain.transition.parameters()]:
+            p.add_(0.1 * torch.randn_like(p))
+    noisy.load_state_dict(plain.state_dict())
+    batch = random_batch(plain.config, batch=16)
+    batch["image"] = torch.rand(16, 3, SIDE, SIDE)
+    losses = {}
+    for mode in ("train", "eval"):
+        for name, policy in (("plain", plain), ("noisy", noisy)):
+            getattr(policy, mode)()
+            torch.manual_seed(5)
+            losses[mode, name] = policy.compute_loss(batch).item()
+    assert losses["train", "plain"] != losses["train", "noisy"]
+    assert losses["eval", "plain"] == losses["eval", "noisy"]
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.0])
+def test_an_impossible_previous_window_noise_is_refused(bad):
+    with pytest.raises(ConfigError, match="prev_noise"):
+        DiffControlOptions(prev_noise=bad)
