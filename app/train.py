@@ -153,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
     data_meta = {"occlusion_augment": augment.describe() if augment is not None else None}
     if dataset.occluded is not None:
         data_meta["recorded_blocked_fraction"] = round(float(dataset.occluded.float().mean()), 4)
+    if dataset.lang_bank is not None:  # instructions drawn from their meaning's phrasings
+        data_meta["resampled_phrasings"] = len(dataset.lang_bank)
 
     def fit(policy):
         policy.fit_normalizers(
