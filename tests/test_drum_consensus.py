@@ -1,0 +1,67 @@
+"""scripts/drum_consensus.py: executing the medoid of K sampled windows."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def consensus():
+    spec = importlib.util.spec_from_file_location(
+        "drum_consensus", ROOT / "scripts" / "drum_consensus.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["drum_consensus"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_medoid_is_the_majoritys_window_in_scaled_units(consensus):
+    strike, hover = np.zeros((4, 2)), np.zeros((4, 2))
+    strike[1:3, 0] = -1.0  # the stick goes down for two steps
+    windows = np.stack([hover, strike, strike + 0.01, strike - 0.01, hover + 0.02])
+    assert consensus.medoid(windows, np.ones(2)) in (1, 2, 3)  # one of the three strikes
+    # each channel counts in units of its range: a small move of a channel whose range is
+    # small is a large one
+    three = np.array([[[0.0, 0.0]], [[0.5, 1e-3]], [[1.0, 0.0]]])
+    assert consensus.medoid(three, np.ones(2)) == 1
+    assert consensus.medoid(three, np.array([1.0, 1e-4])) == 0
+
+
+def test_the_executor_executes_the_medoid_and_keeps_every_sample(consensus, monkeypatch):
+    from policy.runner import WindowExecutor
+
+    drawn = np.zeros((5, 4, 2))
+    drawn[[1, 2, 3], 1:3, 0] = -1.0  # three samples strike, two hover
+    asked = []
+
+    def fake_sample(self, obs, num_samples=1, prev_window=None, denoising_steps=None):
+        asked.append(num_samples)
+        return drawn[:num_samples]
+
+    monkeypatch.setattr(WindowExecutor, "sample", fake_sample)
+    consensus.execute_medoids(5)
+    norm = SimpleNamespace(low=torch.zeros(2), high=torch.ones(2))
+    me = SimpleNamespace(policy=SimpleNamespace(action_normalizer=norm))
+    one = WindowExecutor.sample(me, {}, 1)
+    assert asked == [5] and one.shape == (1, 4, 2) and one[0, 1, 0] == -1.0
+    every = WindowExecutor.sample(me, {}, 5)
+    assert sorted(map(tuple, every.reshape(5, -1))) == sorted(map(tuple, drawn.reshape(5, -1)))
+
+
+def test_too_few_samples_or_no_eval_arguments_are_refused(consensus, capsys):
+    with pytest.raises(SystemExit):
+        consensus.main(["--samples", "1", "--", "--task", "drum"])
+    assert "at least 2" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        consensus.main(["--samples", "4"])
+    assert "after `--`" in capsys.readouterr().err
