@@ -45,3 +45,27 @@ def random_batch(config: PolicyConfig, batch: int = 4, seed: int = 0) -> dict[st
         "prev_action": torch.rand(shape, generator=g) * 2 - 1,
         "state": torch.rand(batch, config.state_dim, generator=g) * 2 - 1,
     }
+
+
+def trained_like_base(seed: int = 1, **kw):
+    """A tiny Diffusion Policy moved away from its initialisation, as a trained base would be
+    (the base a Diff-Control is built on in tests)."""
+    policy = tiny_policy("diffusion_policy", seed=seed, **kw)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return policy
+
+
+def load_script(name: str):
+    """The module of scripts/<name>.py (the scripts are not a package)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module

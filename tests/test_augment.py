@@ -12,7 +12,7 @@ from policy.checkpoint import load_checkpoint, save_checkpoint
 from policy.dataset import WindowDataset
 from policy.diff_control import DiffControlPolicy
 from policy.errors import ConfigError
-from tests.policy_helpers import random_batch, tiny_policy
+from tests.policy_helpers import random_batch, trained_like_base
 
 SIDE = 32
 BOARD = 0.37  # the grey a blocked frame shows, in [0, 1]
@@ -111,13 +111,7 @@ def test_blind_rows_show_a_blocked_frame_the_batch_holds():
 
 @pytest.fixture
 def base():
-    policy = tiny_policy(
-        "diffusion_policy", seed=1, action_dim=2, state_dim=3, image_size=SIDE, vision_width=8
-    )
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    return policy
+    return trained_like_base(action_dim=2, state_dim=3, image_size=SIDE, vision_width=8)
 
 
 def dc_batch(config, b=200):

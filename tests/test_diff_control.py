@@ -6,17 +6,12 @@ import torch
 
 from policy.diff_control import DiffControlPolicy
 from policy.errors import ConfigError
-from tests.policy_helpers import random_batch, tiny_policy
+from tests.policy_helpers import random_batch, trained_like_base
 
 
 @pytest.fixture
 def base():
-    policy = tiny_policy("diffusion_policy", seed=1, action_dim=2, state_dim=3)
-    # Perturb the base away from its initialisation, as a trained base would be.
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    return policy
+    return trained_like_base(action_dim=2, state_dim=3)
 
 
 def test_fresh_diff_control_predicts_exactly_the_base_noise(base):

@@ -2,27 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.policy_helpers import load_script
 
 
 @pytest.fixture(scope="module")
 def consensus():
-    spec = importlib.util.spec_from_file_location(
-        "drum_consensus", ROOT / "scripts" / "drum_consensus.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["drum_consensus"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script("drum_consensus")
 
 
 def test_the_medoid_is_the_majoritys_window_in_scaled_units(consensus):

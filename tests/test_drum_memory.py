@@ -2,23 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.policy_helpers import load_script
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location(
-        "drum_memory", ROOT / "scripts" / "drum_memory.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["drum_memory"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script("drum_memory")
 
 
 def _episode(m, approach: int, wait: int, gaps: list[int], rest: int = 30) -> np.ndarray:

@@ -12,7 +12,7 @@ from policy.augment import OcclusionAugment
 from policy.dataset import WindowDataset
 from policy.diff_control import DiffControlOptions, DiffControlPolicy
 from policy.errors import ConfigError, DatasetError
-from tests.policy_helpers import random_batch, tiny_policy
+from tests.policy_helpers import random_batch, trained_like_base
 
 SIDE = 32
 
@@ -34,13 +34,7 @@ def image_dataset(n_per_episode=(12, 9), lang_dim=4, augment=None):
 
 @pytest.fixture
 def base():
-    policy = tiny_policy(
-        "diffusion_policy", seed=1, action_dim=2, state_dim=3, image_size=SIDE, vision_width=8
-    )
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    return policy
+    return trained_like_base(action_dim=2, state_dim=3, image_size=SIDE, vision_width=8)
 
 
 # ---- image features computed once ----------------------------------------------------------
