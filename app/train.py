@@ -228,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _cache_frozen_features(policy, dataset, rank: int) -> bool:
     """Stage two's base is frozen, so its image features of every frame can be computed once
-    instead of at every step (about a third of a step on the CPU). Not where batches swap
+    instead of at every step (docs/baselines.md). Not where batches swap
     frames (the blocked view: an augment, or blind transition training). Returns whether
     the features were cached."""
     vision = policy.obs_encoder.vision
