@@ -32,15 +32,17 @@ def medoid(windows: np.ndarray, scale: np.ndarray) -> int:
 def execute_medoids(samples: int) -> None:
     """Make every `WindowExecutor` sample `samples` windows and put their medoid first (the
     window it executes)."""
+    import torch
+
     from policy.runner import WindowExecutor
 
     draw = WindowExecutor.sample
 
     def sample(self, obs, num_samples=1, prev_window=None, denoising_steps=None):
         windows = draw(self, obs, max(samples, num_samples), prev_window, denoising_steps)
-        norm = self.policy.action_normalizer
-        span = (norm.high - norm.low).cpu().numpy()
-        first = medoid(windows, np.where(span > 1e-6, span, 1.0))
+        # in the policy's normalised units: each channel scaled by its range in the data
+        scaled = self.policy.action_normalizer.normalize(torch.from_numpy(windows)).numpy()
+        first = medoid(scaled, np.ones(windows.shape[-1]))
         order = [first, *(i for i in range(len(windows)) if i != first)]
         return windows[order][: max(1, num_samples)]
 

@@ -6,8 +6,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import torch
 
+from policy.normalizer import MinMaxNormalizer
 from tests.policy_helpers import load_script
 
 
@@ -41,7 +41,8 @@ def test_the_executor_executes_the_medoid_and_keeps_every_sample(consensus, monk
 
     monkeypatch.setattr(WindowExecutor, "sample", fake_sample)
     consensus.execute_medoids(5)
-    norm = SimpleNamespace(low=torch.zeros(2), high=torch.ones(2))
+    norm = MinMaxNormalizer(2)
+    norm.set_stats([0.0, 0.0], [1.0, 1.0])
     me = SimpleNamespace(policy=SimpleNamespace(action_normalizer=norm))
     one = WindowExecutor.sample(me, {}, 1)
     assert asked == [5] and one.shape == (1, 4, 2) and one[0, 1, 0] == -1.0
