@@ -217,7 +217,7 @@ class TaskInfo:
         experiments: what `diffcontrol reproduce` runs on it: "eval" (Table II), "occlusion"
             (`--occlude`), "move_duck" (`--move-duck`), "sampling" (the drum's Fig. 8),
             "counts" (the drum's strike counts 1-5, `app.counting`).
-        dataset: `dataset(task, method, data, episodes, seed) -> (PolicyConfig,
+        dataset: `dataset(task, method, data, episodes, seed[, episode_range=]) -> (PolicyConfig,
             WindowDataset)`, the training windows (`app.datasets`).
         evaluate: `evaluate(task_info, executor, EvalRequest) -> metrics dict`.
         check_request: raises `ValueError` with a sentence if the request does not apply.
@@ -259,10 +259,10 @@ class TaskInfo:
         return scenes.expert(env)
 
 
-def _robot_dataset(*args) -> tuple:
+def _robot_dataset(*args, **kwargs) -> tuple:
     from app.datasets import robot_dataset
 
-    return robot_dataset(*args)
+    return robot_dataset(*args, **kwargs)
 
 
 def _cosine_dataset(*args) -> tuple:

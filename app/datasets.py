@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from app.presets import preset
 from policy.config import PolicyConfig
-from policy.dataset import WindowDataset, load_replay_buffer
+from policy.dataset import WindowDataset, load_replay_buffer, select_episodes
 
 
 def cosine_config(method: str) -> PolicyConfig:
@@ -29,12 +29,20 @@ def cosine_config(method: str) -> PolicyConfig:
 
 
 def build_dataset(
-    task: str, method: str, data: str | None, episodes: int = 200, seed: int = 0
+    task: str,
+    method: str,
+    data: str | None,
+    episodes: int = 200,
+    seed: int = 0,
+    episode_range: tuple[int, int] | None = None,
 ) -> tuple[PolicyConfig, WindowDataset]:
-    """The policy config for (task, method) and the training windows."""
+    """The policy config for (task, method) and the training windows; `episode_range`
+    (first, last), inclusive, keeps only those episodes of a robot task's `data`."""
     from app.catalogue import task as task_info
 
-    return task_info(task).dataset(task, method, data, episodes, seed)
+    if episode_range is None:
+        return task_info(task).dataset(task, method, data, episodes, seed)
+    return task_info(task).dataset(task, method, data, episodes, seed, episode_range=episode_range)
 
 
 def cosine_dataset(
@@ -57,9 +65,15 @@ def cosine_dataset(
 
 
 def robot_dataset(
-    task: str, method: str, data: str, episodes: int | None = None, seed: int = 0
+    task: str,
+    method: str,
+    data: str,
+    episodes: int | None = None,
+    seed: int = 0,
+    episode_range: tuple[int, int] | None = None,
 ) -> tuple[PolicyConfig, WindowDataset]:
-    """The windows of a `diffcontrol collect` dataset (`episodes`, `seed` are not used)."""
+    """The windows of a `diffcontrol collect` dataset, or of its episodes `episode_range`
+    (first, last; inclusive) only (`episodes`, `seed` are not used)."""
     import numpy as np
 
     from policy.errors import DatasetError
@@ -68,6 +82,8 @@ def robot_dataset(
 
     keys = ("image", "ee_pose", "target_pos")
     buf = load_replay_buffer(data, keys=keys + (("occluded",) if _has_occluded(data) else ()))
+    if episode_range is not None:
+        buf = select_episodes(buf, *episode_range, name=f"The dataset at {data}")
     stored_task = buf["attrs"].get("task")
     if stored_task != task:
         raise DatasetError(f"The dataset at {data} is for task {stored_task!r}, not {task!r}.")

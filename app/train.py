@@ -63,6 +63,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--episodes", type=int, default=200, help="cosine only: trajectories to generate"
     )
+    p.add_argument(
+        "--data-episodes",
+        type=episode_range_type,
+        metavar="A-B",
+        help="robot tasks: train on episodes A to B of --data only (0-based, inclusive), e.g. "
+        "Diff-Control's transition model on demonstrations its --base never saw "
+        "(docs/baselines.md); config.json records it",
+    )
     p.add_argument("--seed", type=seed_type, default=0)
     p.add_argument(
         "--overwrite",
@@ -82,6 +90,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--half", action="store_true", help="store float16 weights (half the size)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def episode_range_type(text: str) -> tuple[int, int]:
+    """argparse type of --data-episodes: "100-299" -> (100, 299)."""
+    first, sep, last = text.partition("-")
+    try:
+        if not sep:
+            raise ValueError
+        a, b = int(first), int(last)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"should be a range of episodes such as 0-99 (first-last, inclusive); got {text!r}"
+        ) from None
+    if a < 0 or b < a:
+        raise argparse.ArgumentTypeError(
+            f"should run from a first episode >= 0 to a last one no smaller; got {text!r}"
+        )
+    return a, b
 
 
 def _with_windows(config, dataset, window: int | None, horizon: int | None):
@@ -123,7 +149,11 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(
             f"--data is required for task {args.task!r} (make one with `diffcontrol collect`)."
         )
-    for flag, value in (("--window", args.window), ("--execution-horizon", args.execution_horizon)):
+    for flag, value in (
+        ("--window", args.window),
+        ("--execution-horizon", args.execution_horizon),
+        ("--data-episodes", args.data_episodes),
+    ):
         if value is not None and not task(args.task).simulated:
             raise CliError(f"{flag} applies to the robot tasks (drum, duck), not the cosine toy.")
     if args.base and args.method != "diff_control":
@@ -144,13 +174,20 @@ def run(args: argparse.Namespace) -> int:
     train_cfg = _train_config(args)
     seed_everything(args.seed)  # before any policy is built: its initial weights too
     config, dataset = build_dataset(
-        args.task, args.method, args.data, episodes=args.episodes, seed=args.seed
+        args.task,
+        args.method,
+        args.data,
+        episodes=args.episodes,
+        seed=args.seed,
+        episode_range=args.data_episodes,
     )
     if args.window is not None or args.execution_horizon is not None:
         config, dataset = _with_windows(config, dataset, args.window, args.execution_horizon)
     # What the training windows were prepared with for a blocked camera (config.json).
     augment = dataset.augment
     data_meta = {"occlusion_augment": augment.describe() if augment is not None else None}
+    if args.data_episodes is not None:
+        data_meta["data_episodes"] = list(args.data_episodes)
     if dataset.occluded is not None:
         data_meta["recorded_blocked_fraction"] = round(float(dataset.occluded.float().mean()), 4)
     if dataset.lang_bank is not None:  # instructions drawn from their meaning's phrasings

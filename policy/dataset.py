@@ -317,6 +317,40 @@ def load_replay_buffer(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str
     return out
 
 
+def select_episodes(buf: dict, first: int, last: int, name: str = "The dataset") -> dict:
+    """Episodes `first`..`last` (inclusive, 0-based) of a `load_replay_buffer` result.
+
+    Per-step arrays (``action`` and the ``keys`` read) are cut to those episodes' steps,
+    per-episode ones (``instruction``, ``seed``) to those episodes, and ``episode_ends`` is
+    counted from the first kept step. ``attrs`` is kept as it is.
+    """
+    ends = np.asarray(buf["episode_ends"], dtype=np.int64)
+    if not 0 <= first <= last:
+        raise DatasetError(
+            f"An episode range runs from a first to a last episode >= 0; got {first}-{last}."
+        )
+    if last >= len(ends):
+        raise DatasetError(
+            f"{name} has {len(ends)} episodes (0-{len(ends) - 1}); asked for {first}-{last}."
+        )
+    start = int(ends[first - 1]) if first > 0 else 0
+    stop = int(ends[last])
+    n = int(ends[-1])
+    out: dict = {"episode_ends": ends[first : last + 1] - start}
+    for key, value in buf.items():
+        if key in ("episode_ends", "attrs"):
+            continue
+        if key in ("instruction", "seed"):
+            out[key] = np.asarray(value)[first : last + 1]
+        elif len(value) == n:
+            out[key] = value[start:stop]
+        else:
+            raise DatasetError(f"{name}: {key!r} has {len(value)} rows, not one per step ({n}).")
+    if "attrs" in buf:
+        out["attrs"] = buf["attrs"]
+    return out
+
+
 def _check_chunks(array, rows: int, name: str) -> None:
     """Every chunk holding rows [0, rows) of `array` must be stored (a deleted or lost chunk
     reads back as the fill value, silently)."""

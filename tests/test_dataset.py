@@ -180,3 +180,36 @@ def test_normaliser_maps_the_range_to_unit_interval_and_a_constant_dimension_bac
     y = torch.tensor([[0.3, -1.0], [-0.5, 1.0]])
     assert torch.allclose(norm.unnormalize(y)[:, 1], torch.tensor([5.0, 5.0]))
     assert torch.allclose(norm.unnormalize(norm.normalize(x)), x)
+
+
+def test_select_episodes_keeps_those_episodes_steps_and_counts_their_ends_from_zero():
+    from policy.dataset import select_episodes
+
+    ends = np.array([3, 7, 12, 14])
+    buf = {
+        "episode_ends": ends,
+        "action": np.arange(14, dtype=np.float32)[:, None],
+        "image": np.arange(14)[:, None, None] * np.ones((1, 2, 2)),
+        "instruction": np.array(["a", "b", "c", "d"]),
+        "seed": np.array([10, 11, 12, 13]),
+        "attrs": {"task": "duck"},
+    }
+    out = select_episodes(buf, 1, 2)
+    assert out["episode_ends"].tolist() == [4, 9]
+    assert out["action"][:, 0].tolist() == list(range(3, 12))
+    assert out["image"][:, 0, 0].tolist() == list(range(3, 12))
+    assert out["instruction"].tolist() == ["b", "c"] and out["seed"].tolist() == [11, 12]
+    assert out["attrs"] == {"task": "duck"}
+    assert select_episodes(buf, 0, 0)["action"][:, 0].tolist() == [0, 1, 2]
+    assert select_episodes(buf, 3, 3)["episode_ends"].tolist() == [2]
+
+
+@pytest.mark.parametrize(
+    ("first", "last", "match"), [(2, 4, "has 4 episodes"), (3, 1, "first"), (-1, 2, "first")]
+)
+def test_an_episode_range_outside_the_dataset_is_refused(first, last, match):
+    from policy.dataset import select_episodes
+
+    buf = {"episode_ends": np.array([3, 7, 12, 14]), "action": np.zeros((14, 1))}
+    with pytest.raises(DatasetError, match=match):
+        select_episodes(buf, first, last)

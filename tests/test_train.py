@@ -385,3 +385,51 @@ def test_train_execution_horizon_is_recorded_and_diff_control_takes_the_bases(
     cosine = ["train", "--task", "cosine", "--method", "diffusion_policy", "--no-progress"]
     assert cli.main([*cosine, "--execution-horizon", "4", "--out", str(tmp_path / "c")]) == 2
     assert "robot tasks" in capsys.readouterr().err
+
+
+def test_train_data_episodes_trains_on_those_episodes_only_and_says_so(
+    tmp_path, capsys, monkeypatch
+):
+    """--data-episodes A-B: the windows come from episodes A..B of --data (e.g. Diff-Control's
+    transition model on demonstrations its base never saw), config.json records the range,
+    and a range the dataset does not hold is one line, not a traceback."""
+    import numpy as np
+
+    import policy.train
+    from app import cli
+    from policy.checkpoint import read_checkpoint_config
+    from policy.dataset import load_replay_buffer
+
+    data = str(tmp_path / "drum.zarr")
+    collect = ["collect", "--task", "drum", "--episodes", "3", "--image-size", "32"]
+    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
+    buf = load_replay_buffer(data)
+    ends = buf["episode_ends"]
+    seen = []
+    real_train = policy.train.train
+
+    def recording_train(pol, dataset, *args, **kwargs):
+        seen.append(dataset.action.numpy().copy())
+        return real_train(pol, dataset, *args, **kwargs)
+
+    monkeypatch.setattr(policy.train, "train", recording_train)
+    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    dp = [*train, "--method", "diffusion_policy"]
+    assert cli.main([*dp, "--data-episodes", "1-2", "--out", str(tmp_path / "dp")]) == 0
+    assert np.array_equal(seen[-1], buf["action"][ends[0] :])
+    assert read_checkpoint_config(tmp_path / "dp")["data_episodes"] == [1, 2]
+    dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
+    assert cli.main([*dc, "--data-episodes", "0-0", "--out", str(tmp_path / "dc")]) == 0
+    assert np.array_equal(seen[-1], buf["action"][: ends[0]])
+    assert read_checkpoint_config(tmp_path / "dc")["data_episodes"] == [0, 0]
+    capsys.readouterr()
+    assert cli.main([*dp, "--data-episodes", "1-3", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "has 3 episodes" in err, err
+    for bad in ("2-1", "7", "a-b"):
+        with pytest.raises(SystemExit):
+            cli.main([*dp, "--data-episodes", bad, "--out", str(tmp_path / "y")])
+        assert "episode" in capsys.readouterr().err
+    cosine = ["train", "--task", "cosine", "--method", "diffusion_policy", "--no-progress"]
+    assert cli.main([*cosine, "--data-episodes", "0-1", "--out", str(tmp_path / "c")]) == 2
+    assert "robot tasks" in capsys.readouterr().err
