@@ -3,7 +3,7 @@
     diffcontrol collect --task duck --out data/duck.zarr
     diffcontrol collect --task drum --counts 1,2,3,4,5 --episodes 300 --out data/drum_counts.zarr
 
-Defaults: 100 duck episodes (Table I has 50; docs/scenes.md says why more), 150 drum. Interrupted collections
+Defaults: 300 duck episodes (Table I has 50; docs/scenes.md says why more), 150 drum. Interrupted collections
 keep their whole episodes; running the same command again resumes them.
 """
 
@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--episodes",
         type=int,
         default=None,
-        help="episodes the dataset should hold (default: 100 duck, 150 drum)",
+        help="episodes the dataset should hold (default: 300 duck, 150 drum)",
     )
     parser.add_argument("--out", required=True, help="dataset path (a .zarr folder)")
     parser.add_argument(

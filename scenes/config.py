@@ -65,9 +65,9 @@ _CONFIGS = {
         control_hz=10.0,
         physics_hz=500.0,
         # Table I has 50; two strategies with half the episodes occluded leave about 12
-        # clear-view demonstrations per strategy at 50, so the shipped data has 100
-        # (docs/scenes.md).
-        default_episodes=100,
+        # clear-view demonstrations per strategy at 50, and a policy trained on 100 fits unseen
+        # scenes three times worse than its own, so the shipped data has 300 (docs/scenes.md).
+        default_episodes=300,
         instructions=(
             "scoop the duck out of the water",
             "lift the rubber duck out of the tank with the ladle",
