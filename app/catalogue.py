@@ -217,7 +217,7 @@ class TaskInfo:
         experiments: what `diffcontrol reproduce` runs on it: "eval" (Table II), "occlusion"
             (`--occlude`), "move_duck" (`--move-duck`), "sampling" (the drum's Fig. 8),
             "counts" (the drum's strike counts 1-5, `app.counting`).
-        dataset: `dataset(task, method, data, episodes, seed[, episode_range=]) -> (PolicyConfig,
+        dataset: `dataset(task, method, data, episodes, seed, episode_range=) -> (PolicyConfig,
             WindowDataset)`, the training windows (`app.datasets`).
         evaluate: `evaluate(task_info, executor, EvalRequest) -> metrics dict`.
         check_request: raises `ValueError` with a sentence if the request does not apply.
@@ -265,10 +265,10 @@ def _robot_dataset(*args, **kwargs) -> tuple:
     return robot_dataset(*args, **kwargs)
 
 
-def _cosine_dataset(*args) -> tuple:
+def _cosine_dataset(*args, **kwargs) -> tuple:
     from app.datasets import cosine_dataset
 
-    return cosine_dataset(*args)
+    return cosine_dataset(*args, **kwargs)
 
 
 def _check_robot(info: TaskInfo, req: EvalRequest) -> None:

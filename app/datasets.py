@@ -40,15 +40,19 @@ def build_dataset(
     (first, last), inclusive, keeps only those episodes of a robot task's `data`."""
     from app.catalogue import task as task_info
 
-    if episode_range is None:
-        return task_info(task).dataset(task, method, data, episodes, seed)
     return task_info(task).dataset(task, method, data, episodes, seed, episode_range=episode_range)
 
 
 def cosine_dataset(
-    task: str, method: str, data: str | None, episodes: int, seed: int
+    task: str,
+    method: str,
+    data: str | None,
+    episodes: int,
+    seed: int,
+    episode_range: tuple[int, int] | None = None,
 ) -> tuple[PolicyConfig, WindowDataset]:
-    """`episodes` generated cosine trajectories (`data` is not used)."""
+    """`episodes` generated cosine trajectories (`data` and `episode_range` are not used:
+    there is no dataset to select from)."""
     from scenes import cosine
 
     config = cosine_config(method)
