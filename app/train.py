@@ -57,6 +57,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "model's training previous windows, in normalised units (default: the task's preset; "
         "0 trains as the paper does)",
     )
+    p.add_argument(
+        "--own-prev-from",
+        metavar="DIR",
+        help="diff_control only: a trained Diff-Control checkpoint (same task, W and h) that "
+        "samples, once before training, the previous window each training window would get "
+        "in its closed loop: its window h steps earlier, from that step's recorded "
+        "observation and previous window (docs/baselines.md, own previous windows)",
+    )
+    p.add_argument(
+        "--own-prev-prob",
+        type=float,
+        metavar="P",
+        help="with --own-prev-from: share of training windows given that sampled previous "
+        "window instead of the recorded one (default 0.5)",
+    )
     p.add_argument("--steps", type=int, help="optimiser steps (default: the task's preset)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
@@ -168,6 +183,12 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--prev-noise only applies to --method diff_control.")
     if args.prev_noise is not None and not 0 <= args.prev_noise < 1:
         raise CliError(f"--prev-noise should be in [0, 1). Got {args.prev_noise}.")
+    if (args.own_prev_from or args.own_prev_prob is not None) and args.method != "diff_control":
+        raise CliError("--own-prev-from and --own-prev-prob only apply to --method diff_control.")
+    if args.own_prev_prob is not None and not args.own_prev_from:
+        raise CliError("--own-prev-prob needs --own-prev-from (the checkpoint that samples them).")
+    if args.own_prev_prob is not None and not 0 < args.own_prev_prob <= 1:
+        raise CliError(f"--own-prev-prob should be in (0, 1]. Got {args.own_prev_prob}.")
     device = resolve_device(args.device)
     rank, _ = distributed_context(device)
     out = Path(args.out)
@@ -240,6 +261,8 @@ def run(args: argparse.Namespace) -> int:
         )
         _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
         meta = {"base_checkpoint": str(args.base or out / "base"), **data_meta}
+        if args.own_prev_from:
+            meta["own_previous"] = _use_own_previous(args, dataset, device, rank)
         meta["image_features_cached"] = _cache_frozen_features(policy, dataset, rank)
         stage_two = preset(args.task, args.method).transition_steps
         if stage_two is not None and args.steps is None:  # --steps sets both stages
@@ -261,6 +284,43 @@ def run(args: argparse.Namespace) -> int:
     )
     _say(rank, f"done: {summary['step']} steps, loss {summary['loss']:.4f}, checkpoint {out}")
     return 0
+
+
+def _use_own_previous(args, dataset, device, rank: int) -> dict:
+    """Sample every training window's own previous window with the --own-prev-from
+    checkpoint and give `--own-prev-prob` of each batch those (what config.json records)."""
+    import time
+
+    from tqdm.auto import tqdm
+
+    from policy.checkpoint import load_checkpoint
+    from policy.diff_control import own_previous_windows
+
+    source = load_checkpoint(args.own_prev_from, method="diff_control", task=args.task)
+    shape = (source.config.window, source.config.execution_horizon)
+    if shape != (dataset.window, dataset.execution_horizon):
+        raise CliError(
+            f"The checkpoint at {args.own_prev_from} plans W={shape[0]}, h={shape[1]}; this run's "
+            f"windows are W={dataset.window}, h={dataset.execution_horizon}."
+        )
+    prob = 0.5 if args.own_prev_prob is None else args.own_prev_prob
+    started = time.time()
+    # Every process samples the same windows (the same seed), so DDP ranks agree.
+    with tqdm(
+        total=len(dataset), desc="own previous windows", unit="window", disable=rank != 0
+    ) as bar:
+        windows = own_previous_windows(
+            source.to(device),
+            dataset,
+            seed=args.seed,
+            progress=lambda done: bar.update(done - bar.n),
+        )
+    dataset.use_own_previous(windows, prob)
+    return {
+        "from": str(args.own_prev_from),
+        "prob": prob,
+        "seconds": round(time.time() - started, 1),
+    }
 
 
 def _cache_frozen_features(policy, dataset, rank: int) -> bool:

@@ -135,6 +135,41 @@ class WindowDataset:
         self.lang_bank: torch.Tensor | None = None
         self.lang_choices: torch.Tensor | None = None
         self.lang_choice_counts: torch.Tensor | None = None
+        self.own_prev: torch.Tensor | None = None
+        self.own_prev_prob = 0.0
+
+    def use_own_previous(self, windows: torch.Tensor, prob: float) -> None:
+        """Give a fraction `prob` of each batch's rows `windows` as their previous window.
+
+        Args:
+            windows: (len(self), W, A) raw actions, one per dataset position: the window a
+                policy sampled itself h steps before that position's step
+                (`policy.diff_control.own_previous_windows`), in place of the recorded one.
+            prob: chance per row and batch, drawn from torch's global generator (which
+                training seeds and resume restores); 0 leaves every previous window recorded.
+        """
+        windows = torch.as_tensor(windows, dtype=torch.float32)
+        shape = (len(self), self.window, self.action.shape[1])
+        if tuple(windows.shape) != shape:
+            raise DatasetError(
+                f"Own previous windows should be {shape}. Got {tuple(windows.shape)}."
+            )
+        if not torch.isfinite(windows).all():
+            raise DatasetError("The own previous windows contain NaN or infinite values.")
+        if not 0.0 <= prob <= 1.0:
+            raise DatasetError(
+                f"The own-previous-window probability should be in [0, 1]. Got {prob}."
+            )
+        self.own_prev = windows
+        self.own_prev_prob = float(prob)
+
+    def previous_step(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For dataset positions (B,): the step h before each one's step, and whether it lies
+        inside the episode (False where the previous window is the episode's first action
+        padded)."""
+        t = self.indices[positions]
+        prev = t - self.execution_horizon
+        return prev.clamp(min=0), prev >= self.start_of_step[t]
 
     def resample_lang(self, bank: np.ndarray, choices: list[list[int]]) -> None:
         """Draw each window's instruction embedding afresh from its episode's choices.
@@ -209,7 +244,17 @@ class WindowDataset:
 
     def batch(self, positions: torch.Tensor) -> dict[str, torch.Tensor]:
         """The batch for dataset positions (B,) (indices into `self.indices`)."""
-        t = self.indices[positions]
+        out = self.batch_at(self.indices[positions], augment=self.augment is not None)
+        if self.own_prev is not None and self.own_prev_prob > 0:
+            own = torch.rand(len(positions)) < self.own_prev_prob
+            out["prev_action"] = torch.where(
+                own[:, None, None], self.own_prev[positions], out["prev_action"]
+            )
+        return out
+
+    def batch_at(self, t: torch.Tensor, augment: bool = False) -> dict[str, torch.Tensor]:
+        """The batch of steps t (B,) (rows of the replay buffer), with the recorded previous
+        windows; `augment` applies `self.augment` (the training batches do)."""
         out = {
             "action": self.action[self._window_rows(t, 0)],
             "prev_action": self.action[self._window_rows(t, -self.execution_horizon)],
@@ -232,7 +277,7 @@ class WindowDataset:
             out["ee_pos"] = self.ee_pos[t]
         if self.occluded is not None:
             out["occluded"] = self.occluded[t]
-        if self.augment is not None:
+        if augment and self.augment is not None:
             out = self.augment(out)
         return out
 

@@ -124,3 +124,58 @@ class DiffControlPolicy(DiffusionPolicy):
         if prev_norm is None:
             return None
         return self.transition(sample, prev_norm, cond)
+
+
+@torch.no_grad()
+def own_previous_windows(
+    policy: DiffControlPolicy,
+    dataset,
+    batch_size: int = 256,
+    seed: int = 0,
+    progress=None,
+) -> torch.Tensor:
+    """The previous window `policy` itself would have handed each training window.
+
+    For the window at step t of a demonstration, this is the window `policy` samples at step
+    t - h from that step's recorded observation and recorded previous window (one step of its
+    closed loop, on the demonstration's path): what conditions the next window when the policy
+    runs, rather than what the expert did. Rows whose step t - h lies before the episode start
+    keep the recorded previous window (the episode's first action, padded), which is also what
+    a rollout's first replan sees. Frames are the recorded ones (no augmentation).
+
+    Args:
+        policy: a Diff-Control policy with the dataset's W and h (in eval mode here).
+        dataset: a `policy.dataset.WindowDataset`.
+        seed: the sampling noise's generator seed, so the windows are reproducible.
+        progress: called with the number of positions done after each chunk, or None.
+
+    Returns:
+        (len(dataset), W, A) raw actions, for `WindowDataset.use_own_previous`.
+    """
+    cfg = policy.config
+    if (cfg.window, cfg.execution_horizon) != (dataset.window, dataset.execution_horizon):
+        raise ConfigError(
+            f"The policy plans W={cfg.window}, h={cfg.execution_horizon}; the dataset's windows "
+            f"are W={dataset.window}, h={dataset.execution_horizon}."
+        )
+    was_training = policy.training
+    policy.eval()
+    device = next(policy.parameters()).device
+    positions = torch.arange(len(dataset))
+    out = torch.empty((len(dataset), cfg.window, cfg.action_dim))
+    try:
+        for i in range(0, len(dataset), batch_size):
+            chunk = positions[i : i + batch_size]
+            step, inside = dataset.previous_step(chunk)
+            batch = dataset.batch_at(step)
+            recorded = dataset.batch_at(dataset.indices[chunk])["prev_action"]
+            obs = {k: v.to(device) for k, v in batch.items() if k not in ("action",)}
+            prev = obs.pop("prev_action")
+            noise = torch.Generator().manual_seed(seed * 1_000_003 + i)
+            sampled = policy.sample(obs, prev_action=prev, generator=noise)[:, 0].cpu()
+            out[chunk] = torch.where(inside[:, None, None], sampled, recorded)
+            if progress is not None:
+                progress(min(i + batch_size, len(dataset)))
+    finally:
+        policy.train(was_training)
+    return out

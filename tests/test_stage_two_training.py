@@ -10,7 +10,7 @@ import torch
 
 from policy.augment import OcclusionAugment
 from policy.dataset import WindowDataset
-from policy.diff_control import DiffControlOptions, DiffControlPolicy
+from policy.diff_control import DiffControlOptions, DiffControlPolicy, own_previous_windows
 from policy.errors import ConfigError, DatasetError
 from tests.policy_helpers import random_batch, trained_like_base
 
@@ -185,3 +185,86 @@ def test_previous_window_noise_changes_training_only(base):
 def test_an_impossible_previous_window_noise_is_refused(bad):
     with pytest.raises(ConfigError, match="prev_noise"):
         DiffControlOptions(prev_noise=bad)
+
+
+# ---- previous windows the policy sampled itself ---------------------------------------------
+
+
+def _moved(dc):
+    with torch.no_grad():  # a transition model that reads its previous window
+        for p in dc.transition.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return dc
+
+
+def test_own_previous_windows_are_the_policys_sample_h_steps_earlier(base):
+    dc = _moved(DiffControlPolicy.from_base(base))
+    ds = image_dataset()
+    windows = own_previous_windows(dc, ds, batch_size=7, seed=4)
+    assert windows.shape == (len(ds), ds.window, 2)
+    step, inside = ds.previous_step(torch.arange(len(ds)))
+    recorded = ds.batch(torch.arange(len(ds)))["prev_action"]
+    # The first h steps of each episode have no step h earlier: their recorded (padded)
+    # previous window stays.
+    starts = [0, 12]
+    for s in starts:
+        assert not inside[s : s + 4].any() and inside[s + 4 :][:4].all()
+        assert torch.equal(windows[s : s + 4], recorded[s : s + 4])
+    # Elsewhere: what the policy samples at step t - h from that step's observation and
+    # recorded previous window (one chunk here, so one generator draws all the noise).
+    assert torch.equal(own_previous_windows(dc, ds, batch_size=7, seed=4), windows)  # seeded
+    whole = own_previous_windows(dc, ds, batch_size=len(ds), seed=4)
+
+    def sampled_at(steps):
+        obs = ds.batch_at(steps)
+        prev = obs.pop("prev_action")
+        noise = torch.Generator().manual_seed(4 * 1_000_003)
+        return dc.sample(obs, prev_action=prev, generator=noise)[:, 0]
+
+    assert torch.allclose(whole[inside], sampled_at(step)[inside], atol=1e-5)
+    assert not torch.allclose(whole[inside], sampled_at(ds.indices)[inside], atol=1e-3)
+    assert not torch.allclose(whole[inside], recorded[inside], atol=1e-3)
+
+
+def test_training_batches_take_the_own_previous_windows_at_the_chosen_share(base):
+    ds = image_dataset()
+    rows = torch.arange(len(ds))
+    recorded = ds.batch(rows)["prev_action"]
+    own = recorded + 10.0  # unmistakable
+    ds.use_own_previous(own, 1.0)
+    assert torch.equal(ds.batch(rows)["prev_action"], own)
+    ds.use_own_previous(own, 0.0)
+    assert torch.equal(ds.batch(rows)["prev_action"], recorded)
+    ds.use_own_previous(own, 0.5)
+    torch.manual_seed(0)
+    shares = []
+    for _ in range(40):
+        prev = ds.batch(rows)["prev_action"]
+        took = (prev == own).all(dim=(1, 2))
+        assert (took | (prev == recorded).all(dim=(1, 2))).all()  # one or the other, whole
+        shares.append(took.float().mean().item())
+    assert 0.4 < np.mean(shares) < 0.6
+    # the windows themselves and their actions are untouched
+    assert torch.equal(ds.batch(rows)["action"], ds.batch_at(ds.indices[rows])["action"])
+
+
+@pytest.mark.parametrize(
+    "windows, prob, match",
+    [
+        (torch.zeros(5, 8, 2), 0.5, "should be"),
+        (torch.full((21, 8, 2), float("nan")), 0.5, "NaN"),
+        (torch.zeros(21, 8, 2), 1.5, "probability"),
+    ],
+)
+def test_bad_own_previous_windows_are_refused(windows, prob, match):
+    ds = image_dataset()
+    with pytest.raises(DatasetError, match=match):
+        ds.use_own_previous(windows, prob)
+    assert ds.own_prev is None
+
+
+def test_own_previous_windows_need_the_datasets_window_and_horizon(base):
+    dc = DiffControlPolicy.from_base(base)
+    ds = WindowDataset(np.zeros((20, 2), np.float32), np.array([20]), window=8, execution_horizon=2)
+    with pytest.raises(ConfigError, match="h=4"):
+        own_previous_windows(dc, ds)

@@ -433,3 +433,57 @@ def test_train_data_episodes_trains_on_those_episodes_only_and_says_so(
     cosine = ["train", "--task", "cosine", "--method", "diffusion_policy", "--no-progress"]
     assert cli.main([*cosine, "--data-episodes", "0-1", "--out", str(tmp_path / "c")]) == 2
     assert "robot tasks" in capsys.readouterr().err
+
+
+def test_train_own_prev_from_gives_the_sampled_previous_windows_and_records_them(
+    tmp_path, capsys, monkeypatch
+):
+    """--own-prev-from DIR: before stage two trains, that Diff-Control checkpoint samples each
+    training window's previous window (its window h steps earlier); --own-prev-prob of the
+    batches' rows get those, config.json says from where and how many, and every bad
+    combination is one line."""
+    import policy.train
+    from app import cli
+    from policy.checkpoint import read_checkpoint_config
+
+    data = str(tmp_path / "drum.zarr")
+    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
+    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
+    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    assert cli.main([*train, "--method", "diffusion_policy", "--out", str(tmp_path / "dp")]) == 0
+    dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
+    assert cli.main([*dc, "--out", str(tmp_path / "dc")]) == 0
+    seen = []
+    real_train = policy.train.train
+
+    def recording_train(pol, dataset, *args, **kwargs):
+        seen.append((dataset.own_prev, dataset.own_prev_prob, dataset))
+        return real_train(pol, dataset, *args, **kwargs)
+
+    monkeypatch.setattr(policy.train, "train", recording_train)
+    own = ["--own-prev-from", str(tmp_path / "dc")]
+    assert cli.main([*dc, *own, "--own-prev-prob", "1", "--out", str(tmp_path / "own")]) == 0
+    windows, prob, dataset = seen[-1]
+    assert prob == 1.0 and windows.shape == (len(dataset), 16, 7)
+    rows = torch.arange(len(dataset))
+    assert torch.equal(dataset.batch(rows)["prev_action"], windows)
+    _, inside = dataset.previous_step(rows)
+    recorded = dataset.batch_at(dataset.indices)["prev_action"]
+    assert not torch.allclose(windows[inside], recorded[inside], atol=1e-3)
+    recorded_meta = read_checkpoint_config(tmp_path / "own")["own_previous"]
+    assert recorded_meta["from"] == str(tmp_path / "dc") and recorded_meta["prob"] == 1.0
+    assert cli.main([*dc, *own, "--out", str(tmp_path / "half")]) == 0
+    assert seen[-1][1] == 0.5  # the default share
+    assert "own_previous" not in read_checkpoint_config(tmp_path / "dc")
+    capsys.readouterr()
+    bad = [
+        ([*dc, "--own-prev-prob", "0.5"], "needs --own-prev-from"),
+        ([*dc, *own, "--own-prev-prob", "0"], "should be in (0, 1]"),
+        ([*train, "--method", "image_bc", *own], "only apply to --method diff_control"),
+        ([*dc, *own, "--execution-horizon", "4"], "this run's windows are W=16, h=4"),
+        ([*dc, "--own-prev-from", str(tmp_path / "nothing")], "nothing"),
+    ]
+    for i, (argv, message) in enumerate(bad):
+        assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
