@@ -6,13 +6,15 @@ planned h steps earlier from that step's recorded observation and recorded previ
 (`policy.diff_control.own_previous_windows`, what `diffcontrol train --own-prev-from` trains
 on). Each window's strikes are counted in its last W - h steps, the part not executed before
 the next replan, as runs of commanded stick heights below the drum head's contact height
-(`scripts/drum_stops.py`'s `commanded_strikes`). Printed per strike count N: windows where either window plans a
-strike, and how the sampled one's strikes differ from the recorded one's (-1: one fewer).
+(`scripts/drum_stops.py`'s `commanded_strikes`). Printed per strike count N: windows where
+either window plans a strike, and how the sampled one's strikes differ from the recorded one's
+(-1: one fewer).
 
     python scripts/drum_own_windows.py --checkpoint assets/checkpoints/drum/diff_control \\
         --data data/drum_counts.zarr
 
-About 3 minutes for the 19994 windows of `data/drum_counts.zarr` on one core.
+About 4 minutes for the 19994 windows of `data/drum_counts.zarr` at one thread (2-core AMD
+EPYC, two training runs beside it).
 """
 
 from __future__ import annotations
