@@ -140,8 +140,8 @@ def own_previous_windows(
     t - h from that step's recorded observation and recorded previous window (one step of its
     closed loop, on the demonstration's path): what conditions the next window when the policy
     runs, rather than what the expert did. Rows whose step t - h lies before the episode start
-    keep the recorded previous window (the episode's first action, padded), which is also what
-    a rollout's first replan sees. Frames are the recorded ones (no augmentation).
+    keep the recorded previous window (the episode's first action, padded): no step of the
+    loop precedes them. Frames are the recorded ones (no augmentation).
 
     Args:
         policy: a Diff-Control policy with the dataset's W and h (in eval mode here).
