@@ -252,13 +252,14 @@ class WindowDataset:
             )
         return out
 
+    def previous_at(self, t: torch.Tensor) -> torch.Tensor:
+        """(B, W, A) the recorded previous windows of steps t (B,), padded at episode edges."""
+        return self.action[self._window_rows(t, -self.execution_horizon)]
+
     def batch_at(self, t: torch.Tensor, augment: bool = False) -> dict[str, torch.Tensor]:
         """The batch of steps t (B,) (rows of the replay buffer), with the recorded previous
         windows; `augment` applies `self.augment` (the training batches do)."""
-        out = {
-            "action": self.action[self._window_rows(t, 0)],
-            "prev_action": self.action[self._window_rows(t, -self.execution_horizon)],
-        }
+        out = {"action": self.action[self._window_rows(t, 0)], "prev_action": self.previous_at(t)}
         if self.state is not None:
             out["state"] = self.state[t]
         if self.image_feature is not None:

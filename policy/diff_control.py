@@ -168,7 +168,7 @@ def own_previous_windows(
             chunk = positions[i : i + batch_size]
             step, inside = dataset.previous_step(chunk)
             batch = dataset.batch_at(step)
-            recorded = dataset.batch_at(dataset.indices[chunk])["prev_action"]
+            recorded = dataset.previous_at(dataset.indices[chunk])
             obs = {k: v.to(device) for k, v in batch.items() if k not in ("action",)}
             prev = obs.pop("prev_action")
             noise = torch.Generator().manual_seed(seed * 1_000_003 + i)

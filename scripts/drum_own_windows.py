@@ -66,7 +66,7 @@ def main() -> int:
         )
     rows = torch.arange(len(dataset))
     _, inside = dataset.previous_step(rows)
-    recorded = dataset.batch_at(dataset.indices[rows])["prev_action"]
+    recorded = dataset.previous_at(dataset.indices[rows])
     h = dataset.execution_horizon
     sampled_n = np.array([commanded_strikes(z, contact) for z in own[:, h:, 2].numpy()])
     recorded_n = np.array([commanded_strikes(z, contact) for z in recorded[:, h:, 2].numpy()])
