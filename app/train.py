@@ -58,6 +58,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "0 trains as the paper does)",
     )
     p.add_argument(
+        "--align-previous",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="diff_control only: the transition model also reads the previous window moved h "
+        "steps earlier, so the actions it shares with the next window line up in time "
+        "(default: the task's preset; --no-align-previous reads it as the paper does; "
+        "docs/baselines.md)",
+    )
+    p.add_argument(
         "--own-prev-from",
         metavar="DIR",
         help="diff_control only: a trained Diff-Control checkpoint (same task, W and h) that "
@@ -183,6 +192,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--prev-noise only applies to --method diff_control.")
     if args.prev_noise is not None and not 0 <= args.prev_noise < 1:
         raise CliError(f"--prev-noise should be in [0, 1). Got {args.prev_noise}.")
+    if args.align_previous is not None and args.method != "diff_control":
+        raise CliError("--align-previous only applies to --method diff_control.")
     if (args.own_prev_from or args.own_prev_prob is not None) and args.method != "diff_control":
         raise CliError("--own-prev-from and --own-prev-prob only apply to --method diff_control.")
     if args.own_prev_prob is not None and not args.own_prev_from:
@@ -253,12 +264,18 @@ def run(args: argparse.Namespace) -> int:
             options["blind_transition_prob"] = args.blind_transition_prob
         if args.prev_noise is not None:
             options["prev_noise"] = args.prev_noise
-        policy = DiffControlPolicy.from_base(base.cpu(), **options)
-        # h is not part of the networks: the transition model is trained, and evaluated, with
-        # the offset this run's windows are cut with
-        policy.config = dataclasses.replace(
-            policy.config, execution_horizon=config.execution_horizon
-        )
+        if args.align_previous is not None:
+            options["align_previous"] = args.align_previous
+        from policy.errors import ConfigError
+
+        # the transition model is trained, and evaluated, with the offset this run's windows
+        # are cut with (the aligned previous window is moved by it)
+        try:
+            policy = DiffControlPolicy.from_base(
+                base.cpu(), execution_horizon=config.execution_horizon, **options
+            )
+        except ConfigError as exc:
+            raise CliError(str(exc)) from None
         _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
         meta = {"base_checkpoint": str(args.base or out / "base"), **data_meta}
         if args.own_prev_from:

@@ -8,6 +8,13 @@ Diff-Control predicts exactly the base's noise. Training then moves the copy awa
 only as far as the previous window helps: a learned transition p(a_[W_t] | a_[W_{t-h}]) in
 action space, the prediction step of a recursive Bayesian filter whose update is the base's
 observation conditioning.
+
+Aligned previous window (`DiffControlOptions.align_previous`, this project's addition; see
+docs/baselines.md): the previous window covers [t - h, t - h + W) and the window being denoised
+[t, t + W), so the actions they share sit h steps apart in the two tensors. With the option on,
+the encoder reads the previous window twice, as it is and moved h steps earlier (its last action
+held for the h steps it does not reach), so the shared actions line up in time with the ones
+they should become, at every level of the copy.
 """
 
 from __future__ import annotations
@@ -28,15 +35,31 @@ def zero_conv(channels_in: int, channels_out: int | None = None) -> nn.Conv1d:
     return conv
 
 
+class AlignedPrevious(nn.Module):
+    """(B, A, W) previous window -> (B, 2A, W): the window, and beside it the same window moved
+    `shift` steps earlier, its last action repeated over the `shift` steps it does not reach."""
+
+    def __init__(self, shift: int) -> None:
+        super().__init__()
+        self.shift = int(shift)
+
+    def forward(self, prev: torch.Tensor) -> torch.Tensor:
+        held = prev[:, :, -1:].expand(-1, -1, self.shift)
+        moved = torch.cat([prev[:, :, self.shift :], held], dim=2)
+        return torch.cat([prev, moved], dim=1)
+
+
 class ControlNet1D(nn.Module):
     """The trainable copy. Built from a base U-Net, whose weights it starts from.
 
     Args:
         base: the base U-Net; its down path and middle block are deep-copied.
         action_dim: A.
+        align_shift: 0 to read the previous window as it is (the paper); h to read it also
+            moved h steps earlier (`AlignedPrevious`), 0 < h < W.
     """
 
-    def __init__(self, base: ConditionalUnet1D, action_dim: int) -> None:
+    def __init__(self, base: ConditionalUnet1D, action_dim: int, align_shift: int = 0) -> None:
         super().__init__()
         opts = base.opts
         dims = opts.down_dims
@@ -44,10 +67,15 @@ class ControlNet1D(nn.Module):
         self.mid = copy.deepcopy(base.mid)
         # The previous window enters the copy's input; the last layer is a zero conv, so at
         # initialisation the copy sees exactly the base's input.
-        self.prev_encoder = nn.Sequential(
-            Conv1dBlock(action_dim, dims[0], opts.kernel_size, opts.n_groups),
+        layers = [
+            Conv1dBlock(
+                action_dim * (2 if align_shift else 1), dims[0], opts.kernel_size, opts.n_groups
+            ),
             zero_conv(dims[0], action_dim),
-        )
+        ]
+        if align_shift:
+            layers.insert(0, AlignedPrevious(align_shift))
+        self.prev_encoder = nn.Sequential(*layers)
         self.zero_skips = nn.ModuleList(zero_conv(d) for d in dims)
         self.zero_mid = zero_conv(dims[-1])
 

@@ -51,10 +51,14 @@ class DiffControlOptions(DiffusionOptions):
             they are.
         prev_noise: standard deviation of the Gaussian noise added to the previous window,
             in normalised units, while the transition model trains; 0 for none (the paper).
+        align_previous: the transition model also reads the previous window moved h steps
+            earlier, in line with the window it conditions (`policy.controlnet.AlignedPrevious`);
+            False reads it as the paper does.
     """
 
     blind_transition_prob: float = 0.0
     prev_noise: float = 0.0
+    align_previous: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -77,18 +81,30 @@ class DiffControlPolicy(DiffusionPolicy):
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__(config)
-        self.transition = ControlNet1D(self.unet, config.action_dim)
+        if self.options.align_previous and config.execution_horizon >= config.window:
+            raise ConfigError(
+                "align_previous needs an execution horizon below the window (the previous and "
+                f"the next window share W - h actions); got W={config.window}, "
+                f"h={config.execution_horizon}."
+            )
+        shift = config.execution_horizon if self.options.align_previous else 0
+        self.transition = ControlNet1D(self.unet, config.action_dim, align_shift=shift)
         self.freeze_base()
 
     @classmethod
-    def from_base(cls, base: DiffusionPolicy, **options) -> DiffControlPolicy:
+    def from_base(
+        cls, base: DiffusionPolicy, execution_horizon: int | None = None, **options
+    ) -> DiffControlPolicy:
         """Diff-Control for a trained base: its weights, statistics and a fresh copy of them.
 
+        `execution_horizon`: h, if not the base's (the previous window's offset).
         `options` are `DiffControlOptions` fields of its own (e.g. blind_transition_prob).
         The result predicts exactly the base's noise until the transition model is trained.
         """
         data = base.config.to_dict()
         data["method"] = "diff_control"
+        if execution_horizon is not None:
+            data["execution_horizon"] = execution_horizon
         data["method_options"] = {**data["method_options"], **options}
         cfg = PolicyConfig.from_dict(data)
         policy = cls(cfg)

@@ -394,7 +394,16 @@ class NativeStep:
             raise ConfigError("the network's output is not a (W, A) window")
         prog.op(_UPDATE, in_=eps)
         self._step = _Compiled(prog, self.lib)
-        self._control = self._control_program(net, half, lanes) if self.with_control else None
+        # an aligned previous window (policy/controlnet.py, AlignedPrevious) is encoded by torch:
+        # once per window, not per denoising step
+        self._torch_control = (
+            net.prev_encoder if self.with_control and len(net.prev_encoder) != 2 else None
+        )
+        self._control = (
+            self._control_program(net, half, lanes)
+            if self.with_control and self._torch_control is None
+            else None
+        )
         self.operations = len(prog.ops)
         #: convolutions whose weights are stored as float16 (exactly), and all of them
         self.half_convs, self.convs = self._step.half_convs, self._step.convs
@@ -418,7 +427,7 @@ class NativeStep:
     def control_input(self, prev_norm: torch.Tensor) -> torch.Tensor:
         """(B, W, A) normalised previous window -> (B, A, W), as `LeanDenoiser.control_input`
         (a transposed view of a (B, W, A) tensor, which `__call__` reads without a copy)."""
-        if self._control is None:
+        if not self.with_control:
             raise ConfigError("this step has no transition model")
         b, w, a = prev_norm.shape
         if (w, a) != (self.window, self.action_dim):
@@ -426,6 +435,9 @@ class NativeStep:
                 f"native step: expected a previous window (B, {self.window}, "
                 f"{self.action_dim}); got {tuple(prev_norm.shape)}"
             )
+        if self._torch_control is not None:
+            with torch.no_grad():
+                return self._torch_control(prev_norm.transpose(1, 2)).contiguous()
         return self._control.run(b, w, a, _contiguous(prev_norm)).transpose(1, 2)
 
     def __call__(self, x, film, coef, noise, control=None) -> torch.Tensor:

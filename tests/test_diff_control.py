@@ -136,3 +136,51 @@ def test_sampled_windows_follow_the_previous_window(steered):
 
     assert torch.equal(sample(prev_a), sample(prev_a.clone()))
     assert not torch.allclose(sample(prev_a), sample(prev_b), atol=1e-4)
+
+
+def test_aligned_previous_reads_the_window_and_the_window_moved_h_steps_earlier():
+    from policy.controlnet import AlignedPrevious
+
+    prev = torch.arange(2 * 2 * 8, dtype=torch.float32).reshape(2, 2, 8)  # (B, A, W)
+    out = AlignedPrevious(3)(prev)
+    assert out.shape == (2, 4, 8)
+    assert torch.equal(out[:, :2], prev)
+    # step i of the moved copy is step i + h of the previous window: the action planned for
+    # the same time; the last one is held over the h steps the previous window never reached
+    assert torch.equal(out[:, 2:, :5], prev[:, :, 3:])
+    assert torch.equal(out[:, 2:, 5:], prev[:, :, -1:].expand(-1, -1, 3))
+
+
+def test_an_aligned_diff_control_reads_the_moved_window_and_starts_as_its_base(base):
+    dc = DiffControlPolicy.from_base(base, align_previous=True)
+    assert dc.transition.prev_encoder[0].shift == dc.config.execution_horizon == 4
+    x, t = torch.randn(3, 8, 2), torch.randint(0, 20, (3,))
+    obs = {"state": torch.randn(3, 3)}
+    prev = torch.randn(3, 8, 2) * 3
+    assert torch.equal(
+        base.predict_noise(x, t, base.encode_obs(obs)),
+        dc.predict_noise(x, t, dc.encode_obs(obs), prev),
+    )
+    # its encoder's first convolution reads 2A channels: the window and the moved window
+    assert dc.transition.prev_encoder[1].block[0].in_channels == 2 * dc.config.action_dim
+
+
+def test_an_aligned_diff_control_needs_a_horizon_below_its_window(base):
+    with pytest.raises(ConfigError, match="align_previous needs an execution horizon below"):
+        DiffControlPolicy.from_base(base, execution_horizon=8, align_previous=True)
+    assert DiffControlPolicy.from_base(base, execution_horizon=2).config.execution_horizon == 2
+
+
+def test_an_aligned_diff_control_survives_a_checkpoint(tmp_path, base):
+    from policy.checkpoint import load_checkpoint, save_checkpoint
+
+    dc = DiffControlPolicy.from_base(base, align_previous=True)
+    with torch.no_grad():
+        for p in dc.transition.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    back = load_checkpoint(save_checkpoint(tmp_path / "dc", dc))
+    assert back.options.align_previous and back.transition.prev_encoder[0].shift == 4
+    obs, prev = {"state": torch.randn(2, 3)}, torch.randn(2, 8, 2)
+    a = dc.sample(obs, 2, prev, generator=torch.Generator().manual_seed(1))
+    b = back.sample(obs, 2, prev, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a, b)

@@ -115,6 +115,21 @@ def test_fast_diff_control_at_initialisation_is_the_base(cache, backend):
     np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_fast_aligned_diff_control_equals_eager(cache, backend):
+    """The aligned previous window (policy/controlnet.py, AlignedPrevious) on every backend."""
+    dc = DiffControlPolicy.from_base(tiny_policy(seed=3), align_previous=True)
+    torch.manual_seed(4)
+    with torch.no_grad():
+        for p in dc.transition.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    quick = fast.FastSampler(dc, backend=backend, cache_dir=cache)
+    obs = {"state": torch.tensor([[0.2]])}
+    prev = torch.linspace(-0.5, 0.5, 8).reshape(1, 8, 1)
+    got, want = seeded(quick, obs, 4, prev), seeded(dc, obs, 4, prev)
+    np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5, rtol=0)
+
+
 @pytest.mark.parametrize("sampler,steps", [("ddim", 5), ("ddim", 3), ("ddpm", 20), ("ddpm", 7)])
 def test_step_table_is_the_diffusers_scheduler(sampler, steps):
     policy = tiny_policy()

@@ -352,8 +352,9 @@ def test_train_execution_horizon_is_recorded_and_diff_control_takes_the_bases(
     tmp_path, capsys, monkeypatch
 ):
     """--execution-horizon sets h in the checkpoint (what evaluation executes per window) and
-    the offset the transition model's previous windows are cut with; a Diff-Control stage
-    two on a --base takes the base's h unless told otherwise."""
+    the offset the transition model's previous windows are cut with (and moved by, with
+    --align-previous); a Diff-Control stage two on a --base takes the base's h unless told
+    otherwise."""
     import policy.train
     from app import cli
 
@@ -378,7 +379,14 @@ def test_train_execution_horizon_is_recorded_and_diff_control_takes_the_bases(
     assert load_checkpoint(tmp_path / "dc").config.execution_horizon == 12 and offsets == [12]
     assert cli.main([*train, *dc, "--execution-horizon", "6", "--out", str(tmp_path / "dc6")]) == 0
     assert load_checkpoint(tmp_path / "dc6").config.execution_horizon == 6 and offsets[-1] == 6
+    # an aligned previous window is moved by this run's h, not the base's
+    aligned = [*train, *dc, "--execution-horizon", "6", "--align-previous"]
+    assert cli.main([*aligned, "--out", str(tmp_path / "dc6a")]) == 0
+    dc6a = load_checkpoint(tmp_path / "dc6a")
+    assert dc6a.options.align_previous and dc6a.transition.prev_encoder[0].shift == 6
     capsys.readouterr()
+    assert cli.main([*argv, "--align-previous", "--out", str(tmp_path / "dpa")]) == 2
+    assert "--align-previous only applies to --method diff_control" in capsys.readouterr().err
     for bad in ("0", "25"):
         code = cli.main([*argv[:-1], bad, "--out", str(tmp_path / f"bad{bad}")])
         assert code == 2 and "between 1 and the window (24)" in capsys.readouterr().err
