@@ -79,7 +79,7 @@ PRESETS: dict[tuple[str, str], Preset] = {
     ("duck", "modattn"):            Preset(2000, 32, 3e-4, 200, ModAttnOptions(), occlusion_swap=0.1),
     ("duck", "bcz_lstm"):           Preset(2000, 32, 3e-4, 200, BCZLSTMOptions(), occlusion_swap=0.1),
     ("drum", "diffusion_policy"):   Preset(10000, 32, 1e-3, 200, _DIFFUSION),
-    ("drum", "diff_control"):       Preset(10000, 32, 1e-3, 200, _DIFF_CONTROL, transition_steps=20000),
+    ("drum", "diff_control"):       Preset(10000, 32, 1e-3, 200, _DIFF_CONTROL, transition_steps=30000),
     ("drum", "image_bc"):           Preset(2000, 32, 3e-4, 200, ImageBCOptions()),
     ("drum", "modattn"):            Preset(2000, 32, 3e-4, 200, ModAttnOptions()),
     ("drum", "bcz_lstm"):           Preset(2000, 32, 3e-4, 200, BCZLSTMOptions()),
