@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from policy.controlnet import AlignedPrevious
 from policy.errors import ConfigError
 
 SOURCE = Path(__file__).with_name("native_step.c")
@@ -396,9 +397,8 @@ class NativeStep:
         self._step = _Compiled(prog, self.lib)
         # an aligned previous window (policy/controlnet.py, AlignedPrevious) is encoded by torch:
         # once per window, not per denoising step
-        self._torch_control = (
-            net.prev_encoder if self.with_control and len(net.prev_encoder) != 2 else None
-        )
+        aligned = self.with_control and isinstance(net.prev_encoder[0], AlignedPrevious)
+        self._torch_control = net.prev_encoder if aligned else None
         self._control = (
             self._control_program(net, half, lanes)
             if self.with_control and self._torch_control is None
