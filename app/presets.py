@@ -5,8 +5,8 @@
 The command line can override the step count, batch size and learning rate (`diffcontrol
 train --steps/--batch-size/--lr`; `--steps` sets both of Diff-Control's stages). Diff-Control's
 two stages (the base as `diffusion_policy`, then the transition model) both use its row's
-optimiser settings, the transition model its row's `transition_steps` where one is given. Why the numbers are what
-they are (what was tried on this machine) is in docs/architecture.md, "Training presets".
+optimiser settings, the transition model its row's `transition_steps` and `transition_lr`
+where they are given (`--steps` and `--lr` set both stages). Why the numbers are what they are (what was tried on this machine) is in docs/architecture.md, "Training presets".
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ class Preset:
             blocked frame (`policy.augment.OcclusionAugment`); 0 for none.
         transition_steps: Diff-Control only: the steps of its stage two (the transition
             model), if not `steps`.
+        transition_lr: Diff-Control only: the learning rate of its stage two, if not `lr`.
         resample_phrasings: each training window's instruction is drawn afresh from the
             training phrasings that mean the same (`app.datasets`; the drum's
             `scenes.drum_instructions.paraphrases`) instead of its episode's recorded one.
@@ -52,6 +53,7 @@ class Preset:
     vision_width: int = VISION_WIDTH
     occlusion_swap: float = 0.0
     transition_steps: int | None = None
+    transition_lr: float | None = None
     resample_phrasings: bool = False
 
     def train_settings(self) -> dict[str, Any]:

@@ -281,9 +281,11 @@ def run(args: argparse.Namespace) -> int:
         if args.own_prev_from:
             meta["own_previous"] = _use_own_previous(args, dataset, device, rank)
         meta["image_features_cached"] = _cache_frozen_features(policy, dataset, rank)
-        stage_two = preset(args.task, args.method).transition_steps
-        if stage_two is not None and args.steps is None:  # --steps sets both stages
-            train_cfg = dataclasses.replace(train_cfg, steps=stage_two)
+        row = preset(args.task, args.method)
+        if row.transition_steps is not None and args.steps is None:  # --steps sets both
+            train_cfg = dataclasses.replace(train_cfg, steps=row.transition_steps)
+        if row.transition_lr is not None and args.lr is None:  # so does --lr
+            train_cfg = dataclasses.replace(train_cfg, lr=row.transition_lr)
     else:
         policy = fit(build_policy(config))
         meta = dict(data_meta)

@@ -293,22 +293,25 @@ def test_diff_controls_stage_two_takes_its_presets_own_step_count(tmp_path, monk
     from app import cli, presets
 
     key = ("cosine", "diff_control")
-    row = dataclasses.replace(presets.PRESETS[key], steps=5, transition_steps=7)
+    row = dataclasses.replace(
+        presets.PRESETS[key], steps=5, lr=1e-3, transition_steps=7, transition_lr=2e-3
+    )
     monkeypatch.setitem(presets.PRESETS, key, row)
     seen = []
 
     def fake_train(policy, dataset, config, out_dir, *args, **kwargs):
-        seen.append((out_dir.name, config.steps))
+        seen.append((out_dir.name, config.steps, config.lr))
         return {"step": config.steps, "loss": 0.0, "seconds": 0.0}
 
     monkeypatch.setattr(policy.train, "train", fake_train)
     argv = ["train", "--task", "cosine", "--method", "diff_control", "--episodes", "4",
             "--out", str(tmp_path / "dc"), "--no-progress"]  # fmt: skip
     assert cli.main(argv) == 0
-    assert seen == [("base", 5), ("dc", 7)]
+    assert seen == [("base", 5, 1e-3), ("dc", 7, 2e-3)]
     seen.clear()
-    assert cli.main([*argv, "--steps", "3"]) == 0  # --steps sets both stages
-    assert seen == [("base", 3), ("dc", 3)]
+    # --steps and --lr set both stages
+    assert cli.main([*argv, "--steps", "3", "--lr", "5e-4"]) == 0
+    assert seen == [("base", 3, 5e-4), ("dc", 3, 5e-4)]
 
 
 def test_train_window_sets_the_checkpoints_window_and_a_mismatched_base_is_refused(
