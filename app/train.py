@@ -280,7 +280,9 @@ def run(args: argparse.Namespace) -> int:
         meta = {"base_checkpoint": str(args.base or out / "base"), **data_meta}
         if args.own_prev_from:
             meta["own_previous"] = _use_own_previous(args, dataset, device, rank)
-        meta["image_features_cached"] = _cache_frozen_features(policy, dataset, rank)
+        meta["image_features_cached"] = _cache_frozen_features(
+            policy, dataset, rank, progress=not args.no_progress
+        )
         row = preset(args.task, args.method)
         if row.transition_steps is not None and args.steps is None:  # --steps sets both
             train_cfg = dataclasses.replace(train_cfg, steps=row.transition_steps)
@@ -326,7 +328,10 @@ def _use_own_previous(args, dataset, device, rank: int) -> dict:
     started = time.time()
     # Every process samples the same windows (the same seed), so DDP ranks agree.
     with tqdm(
-        total=len(dataset), desc="own previous windows", unit="window", disable=rank != 0
+        total=len(dataset),
+        desc="own previous windows",
+        unit="window",
+        disable=rank != 0 or args.no_progress,
     ) as bar:
         windows = own_previous_windows(
             source.to(device),
@@ -342,7 +347,7 @@ def _use_own_previous(args, dataset, device, rank: int) -> dict:
     }
 
 
-def _cache_frozen_features(policy, dataset, rank: int) -> bool:
+def _cache_frozen_features(policy, dataset, rank: int, progress: bool = True) -> bool:
     """Stage two's base is frozen, so its image features of every frame can be computed once
     instead of at every step (docs/baselines.md). Not where batches swap
     frames (the blocked view: an augment, or blind transition training). Returns whether
@@ -359,7 +364,10 @@ def _cache_frozen_features(policy, dataset, rank: int) -> bool:
     from tqdm.auto import tqdm
 
     with tqdm(
-        total=len(dataset.image), desc="image features", unit="frame", disable=rank != 0
+        total=len(dataset.image),
+        desc="image features",
+        unit="frame",
+        disable=rank != 0 or not progress,
     ) as bar:
         vision.eval()
         dataset.cache_image_features(vision, progress=lambda done: bar.update(done - bar.n))

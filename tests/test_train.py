@@ -430,7 +430,9 @@ def test_train_data_episodes_trains_on_those_episodes_only_and_says_so(
     assert np.array_equal(seen[-1], buf["action"][ends[0] :])
     assert read_checkpoint_config(tmp_path / "dp")["data_episodes"] == [1, 2]
     dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
+    capsys.readouterr()
     assert cli.main([*dc, "--data-episodes", "0-0", "--out", str(tmp_path / "dc")]) == 0
+    assert "image features" not in capsys.readouterr().err  # --no-progress hides every bar
     assert np.array_equal(seen[-1], buf["action"][: ends[0]])
     assert read_checkpoint_config(tmp_path / "dc")["data_episodes"] == [0, 0]
     capsys.readouterr()
