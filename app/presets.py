@@ -6,7 +6,8 @@ The command line can override the step count, batch size and learning rate (`dif
 train --steps/--batch-size/--lr`; `--steps` sets both of Diff-Control's stages). Diff-Control's
 two stages (the base as `diffusion_policy`, then the transition model) both use its row's
 optimiser settings, the transition model its row's `transition_steps` and `transition_lr`
-where they are given (`--steps` and `--lr` set both stages). Why the numbers are what they are (what was tried on this machine) is in docs/architecture.md, "Training presets".
+where they are given (`--steps` and `--lr` set both stages). Why the numbers are what they
+are (what was tried on this machine) is in docs/architecture.md, "Training presets".
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ PRESETS: dict[tuple[str, str], Preset] = {
     ("duck", "modattn"):            Preset(2000, 32, 3e-4, 200, ModAttnOptions(), occlusion_swap=0.1),
     ("duck", "bcz_lstm"):           Preset(2000, 32, 3e-4, 200, BCZLSTMOptions(), occlusion_swap=0.1),
     ("drum", "diffusion_policy"):   Preset(10000, 32, 1e-3, 200, _DIFFUSION),
-    ("drum", "diff_control"):       Preset(10000, 32, 1e-3, 200, _DIFF_CONTROL, transition_steps=30000),
+    ("drum", "diff_control"):       Preset(10000, 32, 1e-3, 200, _DIFF_CONTROL, transition_steps=30000, transition_lr=2e-3),
     ("drum", "image_bc"):           Preset(2000, 32, 3e-4, 200, ImageBCOptions()),
     ("drum", "modattn"):            Preset(2000, 32, 3e-4, 200, ModAttnOptions()),
     ("drum", "bcz_lstm"):           Preset(2000, 32, 3e-4, 200, BCZLSTMOptions()),
