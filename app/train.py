@@ -81,9 +81,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="with --own-prev-from: share of training windows given that sampled previous "
         "window instead of the recorded one (default 0.5)",
     )
-    p.add_argument("--steps", type=int, help="optimiser steps (default: the task's preset)")
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--lr", type=float)
+    p.add_argument(
+        "--steps",
+        type=int,
+        help="optimiser steps (default: the task's preset; for diff_control, both stages)",
+    )
+    p.add_argument("--batch-size", type=int, help="windows per step (default: the preset's)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        help="peak learning rate (default: the preset's; for diff_control, both stages)",
+    )
     p.add_argument(
         "--episodes", type=int, default=200, help="cosine only: trajectories to generate"
     )
