@@ -138,6 +138,21 @@ def test_sampled_windows_follow_the_previous_window(steered):
     assert not torch.allclose(sample(prev_a), sample(prev_b), atol=1e-4)
 
 
+def test_the_first_of_n_sampled_windows_does_not_depend_on_n(steered):
+    """The demo samples 8 windows and executes the first; evaluation samples one. From one
+    seed the executed window is the same either way (docs/app.md)."""
+    obs = {"state": torch.randn(1, 3)}
+    prev = torch.linspace(-1, 1, 16).reshape(1, 8, 2)
+
+    def first(n):
+        windows = steered.sample(obs, n, prev, generator=torch.Generator().manual_seed(3))
+        assert windows.shape[1] == n
+        return windows[0, 0]
+
+    for n in (2, 8):
+        assert torch.allclose(first(n), first(1), atol=1e-5), n
+
+
 def test_aligned_previous_reads_the_window_and_the_window_moved_h_steps_earlier():
     from policy.controlnet import AlignedPrevious
 
