@@ -35,12 +35,19 @@ def build_dataset(
     episodes: int = 200,
     seed: int = 0,
     episode_range: tuple[int, int] | None = None,
+    resample_phrasings: bool | None = None,
 ) -> tuple[PolicyConfig, WindowDataset]:
     """The policy config for (task, method) and the training windows; `episode_range`
-    (first, last), inclusive, keeps only those episodes of a robot task's `data`."""
+    (first, last), inclusive, keeps only those episodes of a robot task's `data`;
+    `resample_phrasings` overrides the preset's (None: the preset's)."""
     from app.catalogue import task as task_info
 
-    return task_info(task).dataset(task, method, data, episodes, seed, episode_range=episode_range)
+    if resample_phrasings is None:
+        resample_phrasings = preset(task, method).resample_phrasings
+    kwargs = {"resample_phrasings": True} if resample_phrasings else {}
+    return task_info(task).dataset(
+        task, method, data, episodes, seed, episode_range=episode_range, **kwargs
+    )
 
 
 def cosine_dataset(
@@ -75,9 +82,11 @@ def robot_dataset(
     episodes: int | None = None,
     seed: int = 0,
     episode_range: tuple[int, int] | None = None,
+    resample_phrasings: bool = False,
 ) -> tuple[PolicyConfig, WindowDataset]:
     """The windows of a `diffcontrol collect` dataset, or of its episodes `episode_range`
-    (first, last; inclusive) only (`episodes`, `seed` are not used)."""
+    (first, last; inclusive) only (`episodes`, `seed` are not used), each window's instruction
+    drawn afresh from its meaning's training phrasings if `resample_phrasings`."""
     import numpy as np
 
     from policy.errors import DatasetError
@@ -124,7 +133,7 @@ def robot_dataset(
         occluded=buf.get("occluded"),
         augment=_occlusion_augment(preset(task, method).occlusion_swap, buf),
     )
-    if preset(task, method).resample_phrasings:
+    if resample_phrasings:
         _resample_phrasings(dataset, task, instructions, encoder)
     return config, dataset
 

@@ -103,6 +103,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "Diff-Control's transition model on demonstrations its --base never saw "
         "(docs/baselines.md); config.json records it",
     )
+    p.add_argument(
+        "--resample-phrasings",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="drum only: draw each training window's instruction afresh from the training "
+        "phrasings of its count, the recorded ones and more "
+        "(scenes.drum_instructions.paraphrases), instead of its episode's recorded one "
+        "(default: the preset's; for diff_control without --base, both stages)",
+    )
     p.add_argument("--seed", type=seed_type, default=0)
     p.add_argument(
         "--overwrite",
@@ -208,6 +217,10 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--own-prev-prob needs --own-prev-from (the checkpoint that samples them).")
     if args.own_prev_prob is not None and not 0 < args.own_prev_prob <= 1:
         raise CliError(f"--own-prev-prob should be in (0, 1]. Got {args.own_prev_prob}.")
+    if args.resample_phrasings and args.task != "drum":
+        raise CliError(
+            "--resample-phrasings applies to the drum task only (it has the paraphrase sets)."
+        )
     device = resolve_device(args.device)
     rank, _ = distributed_context(device)
     out = Path(args.out)
@@ -220,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         seed=args.seed,
         episode_range=args.data_episodes,
+        resample_phrasings=args.resample_phrasings,
     )
     if args.window is not None or args.execution_horizon is not None:
         config, dataset = _with_windows(config, dataset, args.window, args.execution_horizon)

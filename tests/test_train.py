@@ -500,3 +500,43 @@ def test_train_own_prev_from_gives_the_sampled_previous_windows_and_records_them
         assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and message in err, err
+
+
+def test_train_resample_phrasings_overrides_the_preset_and_is_recorded(
+    tmp_path, monkeypatch, capsys
+):
+    import dataclasses
+
+    from app import cli, presets
+
+    data = str(tmp_path / "drum.zarr")
+    collect = ["collect", "--task", "drum", "--counts", "2,4", "--episodes", "2"]
+    assert cli.main([*collect, "--image-size", "32", "--no-progress", "--out", data]) == 0
+    train = ["train", "--task", "drum", "--method", "diffusion_policy", "--data", data,
+             "--steps", "2", "--no-progress"]  # fmt: skip
+
+    def drawn_from(out):
+        meta = json.loads((out / "config.json").read_text())
+        return json.dumps(meta).count('"resampled_phrasings"'), meta
+
+    assert cli.main([*train, "--out", str(tmp_path / "off")]) == 0
+    assert drawn_from(tmp_path / "off")[0] == 0  # the preset's: off
+    assert cli.main([*train, "--resample-phrasings", "--out", str(tmp_path / "on")]) == 0
+    count, meta = drawn_from(tmp_path / "on")
+    # two counts' phrasings, the recorded ones and the extra ones of each
+    from scenes.drum_instructions import paraphrases
+
+    assert count == 1
+    bank = 2 * len(paraphrases("hit the drum twice"))
+    assert f'"resampled_phrasings": {bank}' in json.dumps(meta)
+    key = ("drum", "diffusion_policy")
+    monkeypatch.setitem(
+        presets.PRESETS, key, dataclasses.replace(presets.PRESETS[key], resample_phrasings=True)
+    )
+    assert cli.main([*train, "--no-resample-phrasings", "--out", str(tmp_path / "no")]) == 0
+    assert drawn_from(tmp_path / "no")[0] == 0
+    capsys.readouterr()
+    code = cli.main(["train", "--task", "cosine", "--method", "diffusion_policy",
+                     "--resample-phrasings", "--out", str(tmp_path / "c")])  # fmt: skip
+    assert code == 2
+    assert "drum task only" in capsys.readouterr().err
