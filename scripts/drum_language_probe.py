@@ -1,0 +1,114 @@
+"""Can the drum's count be read from the sentence embedding of a held-out phrasing?
+
+The drum policies read "hit the drum N times" only through its all-MiniLM-L6-v2 embedding
+(policy/language.py). This probe asks whether the count is there to be read, apart from any
+policy: it fits three readers on the embeddings of the training phrasings and scores them on
+the held-out ones (scenes/drum_instructions.py), for the phrasings recorded with the
+demonstrations (ten per count) and for those plus the extra phrasings a resampling run draws
+from (twenty per count):
+
+- nearest neighbour: the count of the most similar training phrasing (cosine);
+- centroid: the count whose mean training embedding is most similar;
+- linear: a multinomial logistic regression (one linear layer, full-batch L-BFGS in torch),
+  the kind of map a policy's first layer can learn.
+
+    python scripts/drum_language_probe.py
+
+It prints one line per training set and reader, then each held-out phrasing a reader gets
+wrong. It trains nothing else and needs no checkpoint; about ten seconds on a CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def linear_probe(train_x: np.ndarray, train_y: np.ndarray, weight_decay: float = 1e-3,
+                 seed: int = 0):  # fmt: skip
+    """Fit a multinomial logistic regression; returns a function from (M, D) to labels."""
+    import torch
+
+    torch.manual_seed(seed)
+    classes = np.unique(train_y)
+    index = {c: i for i, c in enumerate(classes)}
+    x = torch.as_tensor(train_x, dtype=torch.float64)
+    y = torch.as_tensor([index[c] for c in train_y])
+    layer = torch.nn.Linear(x.shape[1], len(classes)).double()
+    optimiser = torch.optim.LBFGS(layer.parameters(), max_iter=500, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimiser.zero_grad()
+        loss = torch.nn.functional.cross_entropy(layer(x), y)
+        loss = loss + weight_decay * layer.weight.pow(2).sum()
+        loss.backward()
+        return loss
+
+    optimiser.step(closure)
+
+    def predict(test_x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            scores = layer(torch.as_tensor(test_x, dtype=torch.float64))
+        return classes[scores.argmax(1).numpy()]
+
+    return predict
+
+
+def readers(train_x: np.ndarray, train_y: np.ndarray):
+    """The three readers fitted on (N, D) unit embeddings and their labels."""
+    labels = np.unique(train_y)
+    centroids = np.stack([train_x[train_y == c].mean(0) for c in labels])
+    return {
+        "nearest neighbour": lambda x: train_y[(x @ train_x.T).argmax(1)],
+        "centroid": lambda x: labels[(x @ centroids.T).argmax(1)],
+        "linear": linear_probe(train_x, train_y),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    from policy.language import get_text_encoder
+    from scenes.drum_instructions import (
+        EXTRA_TRAINING_INSTRUCTIONS,
+        HELD_OUT_INSTRUCTIONS,
+        TRAINING_INSTRUCTIONS,
+    )
+
+    encoder = get_text_encoder()
+
+    def embedded(table: dict[int, tuple[str, ...]]):
+        texts = [t for n in sorted(table) for t in table[n]]
+        counts = np.array([n for n in sorted(table) for _ in table[n]])
+        return encoder.encode(texts), counts, texts
+
+    test_x, test_y, test_texts = embedded(HELD_OUT_INSTRUCTIONS)
+    sets = {
+        "recorded (10 per count)": TRAINING_INSTRUCTIONS,
+        "recorded + extra (20 per count)": {
+            n: TRAINING_INSTRUCTIONS[n] + EXTRA_TRAINING_INSTRUCTIONS[n]
+            for n in TRAINING_INSTRUCTIONS
+        },
+    }
+    print(f"{len(test_texts)} held-out phrasings, counts 1-5")
+    for name, table in sets.items():
+        train_x, train_y, _ = embedded(table)
+        for reader, predict in readers(train_x, train_y).items():
+            guess = predict(test_x)
+            pairs = zip(test_texts, guess, test_y, strict=True)
+            wrong = [f"{t!r} -> {g}" for t, g, y in pairs if g != y]
+            print(f"{name:32s} {reader:18s} {np.mean(guess == test_y):6.0%}"
+                  + (f"   wrong: {'; '.join(wrong)}" if wrong else ""))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
