@@ -185,18 +185,7 @@ def train(
     params = list(policy.trainable_parameters())
     if not params:
         raise ConfigError("The policy has no trainable parameters.")
-    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    schedule = get_scheduler(
-        "cosine",
-        optimizer,
-        num_warmup_steps=min(config.warmup_steps, config.steps // 4),
-        num_training_steps=config.steps,
-    )
-    ema = (
-        EMAModel(params, power=config.ema_power, use_ema_warmup=True)
-        if config.ema_power > 0
-        else None
-    )
+    optimizer, schedule, ema = optimisers(params, config)
     step = 0
     state_path = out_dir / STATE_FILE
     if state_path.exists():
@@ -235,17 +224,9 @@ def train(
                 if step >= config.steps:
                     break
                 batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-                loss = model(batch)
-                if not torch.isfinite(loss):
-                    raise ConfigError(f"The loss became {loss.item()} at step {step}; lower --lr.")
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if config.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-                optimizer.step()
-                schedule.step()
-                if ema is not None:
-                    ema.step(params)
+                loss = training_step(
+                    model, batch, params, optimizer, schedule, ema, config.grad_clip, step
+                )
                 step += 1
                 value = loss.item()
                 running = value if running is None else 0.95 * running + 0.05 * value
@@ -290,6 +271,43 @@ def train(
         ema.copy_to(params)  # leave the policy holding the weights used for inference
     policy.eval()
     return {"step": step, "loss": last_loss, "seconds": round(time.time() - started, 2)}
+
+
+def optimisers(params: list, config: TrainConfig) -> tuple:
+    """`train`'s AdamW, its cosine learning-rate schedule with warm-up, and the EMA of the
+    weights (None when `config.ema_power` is 0) for `params`."""
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    schedule = get_scheduler(
+        "cosine",
+        optimizer,
+        num_warmup_steps=min(config.warmup_steps, config.steps // 4),
+        num_training_steps=config.steps,
+    )
+    ema = (
+        EMAModel(params, power=config.ema_power, use_ema_warmup=True)
+        if config.ema_power > 0
+        else None
+    )
+    return optimizer, schedule, ema
+
+
+def training_step(model, batch, params, optimizer, schedule, ema, grad_clip: float, step: int):
+    """One optimiser step of `train` on one batch: the loss, its gradient, clipping, the
+    optimiser and learning-rate schedule, the EMA. Returns the loss (a tensor). A loss that is
+    not finite raises ConfigError before any weight changes. `scripts/bench_train_step.py`
+    times exactly this."""
+    loss = model(batch)
+    if not torch.isfinite(loss):
+        raise ConfigError(f"The loss became {loss.item()} at step {step}; lower --lr.")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    optimizer.step()
+    schedule.step()
+    if ema is not None:
+        ema.step(params)
+    return loss
 
 
 def _save(out_dir, policy, optimizer, schedule, ema, params, step, dataset, config, meta) -> None:
