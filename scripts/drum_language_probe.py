@@ -13,9 +13,15 @@ from (twenty per count):
   the kind of map a policy's first layer can learn.
 
     python scripts/drum_language_probe.py
+    python scripts/drum_language_probe.py --checkpoint assets/checkpoints/drum/diff_control
 
 It prints one line per training set and reader, then each held-out phrasing a reader gets
-wrong. It trains nothing else and needs no checkpoint; about ten seconds on a CPU.
+wrong. It trains nothing else and needs no checkpoint; about ten seconds on a CPU. With
+``--checkpoint`` it also probes the sentence as that policy's networks first see it: through
+each language projection of its observation encoders (``ObservationEncoder.lang``, 384 to 32
+values in the drum presets; Diff-Control's transition model reads the frozen base's), the
+projected vectors scaled to unit length so that every reader compares directions, as it does
+for the embeddings.
 """
 
 from __future__ import annotations
@@ -70,12 +76,54 @@ def readers(train_x: np.ndarray, train_y: np.ndarray):
     }
 
 
+def language_projections(policy) -> dict:
+    """name -> function from (M, L) embeddings to (M, F) unit vectors, one per observation
+    encoder of `policy` that reads language."""
+    import torch
+
+    from policy.obs_encoder import ObservationEncoder
+
+    found = {}
+    for name, module in policy.named_modules():
+        if not isinstance(module, ObservationEncoder) or module.lang is None:
+            continue
+
+        def project(x: np.ndarray, layer=module.lang) -> np.ndarray:
+            with torch.no_grad():
+                y = layer(torch.as_tensor(x, dtype=layer.weight.dtype)).double().numpy()
+            return y / np.linalg.norm(y, axis=1, keepdims=True)
+
+        found[f"{name}.lang" if name else "lang"] = project
+    return found
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.parse_args()
+    parser.add_argument(
+        "--checkpoint", type=Path, default=None,
+        help="also probe the embeddings through this policy's language projections "
+        "(a drum checkpoint directory, e.g. assets/checkpoints/drum/diff_control)",
+    )  # fmt: skip
+    args = parser.parse_args()
     import torch
 
     torch.set_num_threads(1)
+    views = {"embedding": lambda x: x}
+    if args.checkpoint is not None:
+        from policy.checkpoint import load_checkpoint
+        from policy.errors import PolicyError
+
+        try:
+            policy = load_checkpoint(args.checkpoint)
+        except (PolicyError, OSError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        projections = language_projections(policy)
+        if not projections:
+            print(f"error: {args.checkpoint} is a policy that reads no language "
+                  f"(task {policy.config.task!r}).", file=sys.stderr)  # fmt: skip
+            return 2
+        views.update(projections)
     from policy.language import get_text_encoder
     from scenes.drum_instructions import (
         EXTRA_TRAINING_INSTRUCTIONS,
@@ -99,14 +147,19 @@ def main() -> int:
         },
     }
     print(f"{len(test_texts)} held-out phrasings, counts 1-5")
-    for name, table in sets.items():
-        train_x, train_y, _ = embedded(table)
-        for reader, predict in readers(train_x, train_y).items():
-            guess = predict(test_x)
-            pairs = zip(test_texts, guess, test_y, strict=True)
-            wrong = [f"{t!r} -> {g}" for t, g, y in pairs if g != y]
-            print(f"{name:32s} {reader:18s} {np.mean(guess == test_y):6.0%}"
-                  + (f"   wrong: {'; '.join(wrong)}" if wrong else ""))  # fmt: skip
+    for view, transform in views.items():
+        if len(views) > 1:
+            print(f"-- {view}" + (" (the sentence embedding itself)" if view == "embedding"
+                                  else f" of {args.checkpoint}"))  # fmt: skip
+        for name, table in sets.items():
+            train_x, train_y, _ = embedded(table)
+            predictors = readers(transform(train_x), train_y)
+            for reader, predict in predictors.items():
+                guess = predict(transform(test_x))
+                pairs = zip(test_texts, guess, test_y, strict=True)
+                wrong = [f"{t!r} -> {g}" for t, g, y in pairs if g != y]
+                print(f"{name:32s} {reader:18s} {np.mean(guess == test_y):6.0%}"
+                      + (f"   wrong: {'; '.join(wrong)}" if wrong else ""))  # fmt: skip
     return 0
 
 
