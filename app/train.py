@@ -28,6 +28,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "build on (default: train one into OUT/base first)",
     )
     p.add_argument(
+        "--init-from",
+        metavar="DIR",
+        help="diff_control with --base only: start stage two from this trained Diff-Control "
+        "checkpoint's transition model (built on the same base) instead of the base's copy, "
+        "with a fresh optimiser and learning-rate schedule: a fine-tune, e.g. with "
+        "--resample-phrasings; config.json records it",
+    )
+    p.add_argument(
         "--blind-transition-prob",
         type=float,
         help="diff_control only: share of the transition model's training windows shown the "
@@ -199,6 +207,11 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(f"{flag} applies to the robot tasks (drum, duck), not the cosine toy.")
     if args.base and args.method != "diff_control":
         raise CliError("--base only applies to --method diff_control.")
+    if args.init_from and (args.method != "diff_control" or not args.base):
+        raise CliError(
+            "--init-from applies to --method diff_control with --base (the base the "
+            "checkpoint was trained on)."
+        )
     if args.blind_transition_prob is not None and args.method != "diff_control":
         raise CliError("--blind-transition-prob only applies to --method diff_control.")
     if args.blind_transition_prob is not None and not 0 <= args.blind_transition_prob < 1:
@@ -298,8 +311,10 @@ def run(args: argparse.Namespace) -> int:
             )
         except ConfigError as exc:
             raise CliError(str(exc)) from None
-        _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
         meta = {"base_checkpoint": str(args.base or out / "base"), **data_meta}
+        if args.init_from:
+            meta["init_from"] = _start_from(policy, args.init_from, args.task)
+        _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
         if args.own_prev_from:
             meta["own_previous"] = _use_own_previous(args, dataset, device, rank)
         meta["image_features_cached"] = _cache_frozen_features(
@@ -327,6 +342,42 @@ def run(args: argparse.Namespace) -> int:
     )
     _say(rank, f"done: {summary['step']} steps, loss {summary['loss']:.4f}, checkpoint {out}")
     return 0
+
+
+def _start_from(policy, directory: str, task_name: str) -> dict:
+    """Load a trained Diff-Control's weights into `policy` (built on its --base); refuses a
+    checkpoint of another shape or one whose frozen base is not that base."""
+    import torch
+
+    from policy.checkpoint import load_checkpoint
+    from policy.errors import PolicyError
+
+    try:
+        source = load_checkpoint(directory, method="diff_control", task=task_name)
+    except PolicyError as exc:
+        raise CliError(f"--init-from: {exc}") from None
+    if source.config.window != policy.config.window or (
+        source.config.execution_horizon != policy.config.execution_horizon
+    ):
+        raise CliError(
+            f"--init-from: {directory} has W = {source.config.window}, h = "
+            f"{source.config.execution_horizon}; this run W = {policy.config.window}, h = "
+            f"{policy.config.execution_horizon}."
+        )
+    theirs = source.state_dict()
+    mine = policy.state_dict()
+    if set(theirs) != set(mine) or any(theirs[k].shape != mine[k].shape for k in mine):
+        raise CliError(f"--init-from: {directory} is a Diff-Control of another architecture.")
+    frozen = {name for name, p in policy.named_parameters() if not p.requires_grad}
+    differ = [k for k in frozen if not torch.allclose(theirs[k], mine[k], rtol=1e-3, atol=1e-5)]
+    if differ:
+        raise CliError(
+            f"--init-from: {directory} was trained on another base than --base (its "
+            f"{differ[0]} differs)."
+        )
+    policy.load_state_dict(theirs)
+    return {"checkpoint": str(directory), "training_steps": source.checkpoint_meta.get(
+        "training_steps")}  # fmt: skip
 
 
 def _use_own_previous(args, dataset, device, rank: int) -> dict:

@@ -540,3 +540,55 @@ def test_train_resample_phrasings_overrides_the_preset_and_is_recorded(
                      "--resample-phrasings", "--out", str(tmp_path / "c")])  # fmt: skip
     assert code == 2
     assert "drum task only" in capsys.readouterr().err
+
+
+def test_train_init_from_starts_stage_two_from_a_trained_transition_model(
+    tmp_path, capsys, monkeypatch
+):
+    """--init-from DIR: stage two begins at that Diff-Control's weights (a fine-tune), records
+    it, and refuses a checkpoint that is not a Diff-Control on this --base in one line."""
+    import policy.train
+    from app import cli
+    from policy.checkpoint import load_checkpoint, read_checkpoint_config
+
+    data = str(tmp_path / "drum.zarr")
+    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
+    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
+    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    dp = [*train, "--method", "diffusion_policy"]
+    assert cli.main([*dp, "--out", str(tmp_path / "dp")]) == 0
+    assert cli.main([*dp, "--seed", "1", "--out", str(tmp_path / "dp1")]) == 0
+    dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
+    assert cli.main([*dc, "--lr", "0.05", "--out", str(tmp_path / "dc")]) == 0
+    trained = load_checkpoint(tmp_path / "dc").state_dict()
+    started = []
+    real_train = policy.train.train
+
+    def recording_train(pol, *args, **kwargs):
+        started.append({k: v.clone() for k, v in pol.state_dict().items()})
+        return real_train(pol, *args, **kwargs)
+
+    monkeypatch.setattr(policy.train, "train", recording_train)
+    init = ["--init-from", str(tmp_path / "dc")]
+    assert cli.main([*dc, *init, "--out", str(tmp_path / "ft")]) == 0
+    moved = [k for k in trained if k.startswith("transition.")]
+    assert moved and all(torch.equal(started[-1][k], trained[k]) for k in trained)
+    assert cli.main([*dc, "--out", str(tmp_path / "plain")]) == 0  # without: the base's copy
+    assert not all(torch.equal(started[-1][k], trained[k]) for k in moved)
+    assert read_checkpoint_config(tmp_path / "ft")["init_from"] == {
+        "checkpoint": str(tmp_path / "dc"), "training_steps": 2
+    }  # fmt: skip
+    assert "init_from" not in read_checkpoint_config(tmp_path / "plain")
+    capsys.readouterr()
+    other_base = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp1")]
+    bad = [
+        ([*train, "--method", "diff_control", *init], "with --base"),
+        ([*dp, *init], "with --base"),
+        ([*other_base, *init], "trained on another base"),
+        ([*dc, "--init-from", str(tmp_path / "dp")], "not 'diff_control'"),
+        ([*dc, "--init-from", str(tmp_path / "nothing")], "No checkpoint"),
+    ]
+    for i, (argv, message) in enumerate(bad):
+        assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
