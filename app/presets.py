@@ -114,4 +114,5 @@ def transition_options(task: str) -> dict[str, Any]:
         "blind_transition_prob": options.blind_transition_prob,
         "prev_noise": options.prev_noise,
         "align_previous": options.align_previous,
+        "lang_noise": options.lang_noise,
     }

@@ -66,6 +66,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "0 trains as the paper does)",
     )
     p.add_argument(
+        "--lang-noise",
+        type=float,
+        metavar="STD",
+        help="diff_control only: standard deviation of the noise added to each value of the "
+        "instruction's sentence embedding while the transition model trains (then scaled back "
+        "to unit length) (default: the task's preset; 0 trains as the paper does)",
+    )
+    p.add_argument(
         "--align-previous",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -222,6 +230,10 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--prev-noise only applies to --method diff_control.")
     if args.prev_noise is not None and not 0 <= args.prev_noise < 1:
         raise CliError(f"--prev-noise should be in [0, 1). Got {args.prev_noise}.")
+    if args.lang_noise is not None and args.method != "diff_control":
+        raise CliError("--lang-noise only applies to --method diff_control.")
+    if args.lang_noise is not None and not 0 <= args.lang_noise < 1:
+        raise CliError(f"--lang-noise should be in [0, 1). Got {args.lang_noise}.")
     if args.align_previous is not None and args.method != "diff_control":
         raise CliError("--align-previous only applies to --method diff_control.")
     if (args.own_prev_from or args.own_prev_prob is not None) and args.method != "diff_control":
@@ -299,6 +311,8 @@ def run(args: argparse.Namespace) -> int:
             options["blind_transition_prob"] = args.blind_transition_prob
         if args.prev_noise is not None:
             options["prev_noise"] = args.prev_noise
+        if args.lang_noise is not None:
+            options["lang_noise"] = args.lang_noise
         if args.align_previous is not None:
             options["align_previous"] = args.align_previous
         from policy.errors import ConfigError

@@ -24,6 +24,14 @@ the transition model trains, Gaussian noise of this standard deviation (in the n
 own earlier sample, never quite a demonstration's; the noise trains the transition model on
 previous windows that differ from the demonstrations' as its own do. 0 (the default) trains
 as the paper does.
+
+Instruction noise (`DiffControlOptions.lang_noise`, this project's addition for the drum's
+held-out phrasings; docs/evaluation.md): while the transition model trains, Gaussian noise of
+this standard deviation per value is added to the sentence embedding, which is then scaled back
+to its own length (the embeddings are unit vectors). A phrasing no demonstration uses is a
+nearby point of the same sphere; the noise trains the transition model to read the
+neighbourhood of its training phrasings rather than the points. 0 (the default) trains as the
+paper does.
 """
 
 from __future__ import annotations
@@ -51,6 +59,9 @@ class DiffControlOptions(DiffusionOptions):
             they are.
         prev_noise: standard deviation of the Gaussian noise added to the previous window,
             in normalised units, while the transition model trains; 0 for none (the paper).
+        lang_noise: standard deviation of the Gaussian noise added to each value of the
+            sentence embedding (then scaled back to its length) while the transition model
+            trains; 0 for none (the paper).
         align_previous: the transition model also reads the previous window moved h steps
             earlier, in line with the window it conditions (`policy.controlnet.AlignedPrevious`);
             False reads it as the paper does.
@@ -59,6 +70,7 @@ class DiffControlOptions(DiffusionOptions):
     blind_transition_prob: float = 0.0
     prev_noise: float = 0.0
     align_previous: bool = False
+    lang_noise: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -70,6 +82,10 @@ class DiffControlOptions(DiffusionOptions):
         if not 0.0 <= self.prev_noise < 1.0:
             raise ConfigError(
                 f"`prev_noise` should be in [0, 1). Got prev_noise={self.prev_noise}."
+            )
+        if not 0.0 <= self.lang_noise < 1.0:
+            raise ConfigError(
+                f"`lang_noise` should be in [0, 1). Got lang_noise={self.lang_noise}."
             )
 
 
@@ -129,6 +145,11 @@ class DiffControlPolicy(DiffusionPolicy):
                 prev = self.action_normalizer.normalize(batch["prev_action"])
                 prev = prev + self.options.prev_noise * torch.randn_like(prev)
                 batch = {**batch, "prev_action": self.action_normalizer.unnormalize(prev)}
+            if self.options.lang_noise > 0 and "lang" in batch:
+                lang = batch["lang"]
+                noisy = lang + self.options.lang_noise * torch.randn_like(lang)
+                scale = lang.norm(dim=-1, keepdim=True) / noisy.norm(dim=-1, keepdim=True)
+                batch = {**batch, "lang": noisy * scale}
         return super().compute_loss(batch)
 
     def control(

@@ -187,6 +187,48 @@ def test_an_impossible_previous_window_noise_is_refused(bad):
         DiffControlOptions(prev_noise=bad)
 
 
+# ---- noise on the instruction's embedding ----------------------------------------------------
+
+
+def test_instruction_noise_moves_the_embedding_on_its_sphere_in_training_only(monkeypatch):
+    from policy.diffusion_policy import DiffusionPolicy
+    from tests.policy_helpers import trained_like_base
+
+    lang_base = trained_like_base(lang_dim=384)
+    plain = DiffControlPolicy.from_base(lang_base)
+    noisy = DiffControlPolicy.from_base(lang_base, lang_noise=0.05)
+    seen = []
+    real = DiffusionPolicy.compute_loss
+
+    def recording(self, batch):
+        seen.append(batch["lang"].clone())
+        return real(self, batch)
+
+    batch = random_batch(plain.config, batch=16)
+    lang = torch.randn(16, 384)
+    batch["lang"] = lang / lang.norm(dim=-1, keepdim=True)
+    losses = {}
+    monkeypatch.setattr(DiffusionPolicy, "compute_loss", recording)  # what the base is handed
+    for mode in ("train", "eval"):
+        for name, policy in (("plain", plain), ("noisy", noisy)):
+            getattr(policy, mode)()
+            torch.manual_seed(5)
+            losses[mode, name] = policy.compute_loss(batch).item()
+    train_plain, train_noisy, eval_plain, eval_noisy = seen
+    assert torch.equal(train_plain, batch["lang"]) and torch.equal(eval_noisy, batch["lang"])
+    assert torch.equal(eval_plain, batch["lang"])
+    moved = torch.nn.functional.cosine_similarity(train_noisy, batch["lang"], dim=-1)
+    assert (moved < 0.999).all() and (moved > 0.5).all()  # near, not on, the phrasing
+    torch.testing.assert_close(train_noisy.norm(dim=-1), torch.ones(16))  # on the sphere
+    assert losses["eval", "plain"] == losses["eval", "noisy"]
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.0])
+def test_an_impossible_instruction_noise_is_refused(bad):
+    with pytest.raises(ConfigError, match="lang_noise"):
+        DiffControlOptions(lang_noise=bad)
+
+
 # ---- previous windows the policy sampled itself ---------------------------------------------
 
 

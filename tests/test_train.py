@@ -592,3 +592,28 @@ def test_train_init_from_starts_stage_two_from_a_trained_transition_model(
         assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and message in err, err
+
+
+def test_train_lang_noise_reaches_the_transition_models_options(tmp_path, capsys):
+    from app import cli
+    from policy.checkpoint import load_checkpoint
+
+    data = str(tmp_path / "drum.zarr")
+    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
+    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
+    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    assert cli.main([*train, "--method", "diffusion_policy", "--out", str(tmp_path / "dp")]) == 0
+    dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
+    assert cli.main([*dc, "--lang-noise", "0.03", "--out", str(tmp_path / "dc")]) == 0
+    assert load_checkpoint(tmp_path / "dc").options.lang_noise == 0.03
+    assert cli.main([*dc, "--out", str(tmp_path / "plain")]) == 0
+    assert load_checkpoint(tmp_path / "plain").options.lang_noise == 0.0  # the preset's
+    capsys.readouterr()
+    bad = [
+        ([*train, "--method", "image_bc", "--lang-noise", "0.03"], "only applies"),
+        ([*dc, "--lang-noise", "1.5"], "should be in [0, 1)"),
+    ]
+    for i, (argv, message) in enumerate(bad):
+        assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
