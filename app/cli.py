@@ -51,6 +51,15 @@ def seed_type(text: str) -> int:
     return value
 
 
+def wrapper_arguments(argv: list[str] | None) -> tuple[list[str], list[str]]:
+    """A script that wraps a `diffcontrol` command: its own arguments (before `--`) and those it
+    hands on (after), from `argv` or the command line."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--" not in argv:
+        return argv, []
+    return argv[: argv.index("--")], argv[argv.index("--") + 1 :]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="diffcontrol",

@@ -361,10 +361,7 @@ def test_train_execution_horizon_is_recorded_and_diff_control_takes_the_bases(
     import policy.train
     from app import cli
 
-    data = str(tmp_path / "drum.zarr")
-    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
-    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
-    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    train = _tiny_drum(tmp_path)
     base = tmp_path / "dp24h12"
     argv = [*train, "--method", "diffusion_policy", "--window", "24", "--execution-horizon", "12"]
     assert cli.main([*argv, "--out", str(base)]) == 0
@@ -448,6 +445,16 @@ def test_train_data_episodes_trains_on_those_episodes_only_and_says_so(
     assert "robot tasks" in capsys.readouterr().err
 
 
+def _tiny_drum(tmp_path) -> list[str]:
+    """Two drum episodes at 32 px in tmp_path; the `train` arguments for two steps on them."""
+    from app import cli
+
+    data = str(tmp_path / "drum.zarr")
+    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
+    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
+    return ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+
+
 def test_train_own_prev_from_gives_the_sampled_previous_windows_and_records_them(
     tmp_path, capsys, monkeypatch
 ):
@@ -459,10 +466,7 @@ def test_train_own_prev_from_gives_the_sampled_previous_windows_and_records_them
     from app import cli
     from policy.checkpoint import read_checkpoint_config
 
-    data = str(tmp_path / "drum.zarr")
-    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
-    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
-    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    train = _tiny_drum(tmp_path)
     assert cli.main([*train, "--method", "diffusion_policy", "--out", str(tmp_path / "dp")]) == 0
     dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
     assert cli.main([*dc, "--out", str(tmp_path / "dc")]) == 0
@@ -551,10 +555,7 @@ def test_train_init_from_starts_stage_two_from_a_trained_transition_model(
     from app import cli
     from policy.checkpoint import load_checkpoint, read_checkpoint_config
 
-    data = str(tmp_path / "drum.zarr")
-    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
-    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
-    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    train = _tiny_drum(tmp_path)
     dp = [*train, "--method", "diffusion_policy"]
     assert cli.main([*dp, "--out", str(tmp_path / "dp")]) == 0
     assert cli.main([*dp, "--seed", "1", "--out", str(tmp_path / "dp1")]) == 0
@@ -598,10 +599,7 @@ def test_train_lang_noise_reaches_the_transition_models_options(tmp_path, capsys
     from app import cli
     from policy.checkpoint import load_checkpoint
 
-    data = str(tmp_path / "drum.zarr")
-    collect = ["collect", "--task", "drum", "--episodes", "2", "--image-size", "32"]
-    assert cli.main([*collect, "--no-progress", "--out", data]) == 0
-    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    train = _tiny_drum(tmp_path)
     assert cli.main([*train, "--method", "diffusion_policy", "--out", str(tmp_path / "dp")]) == 0
     dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
     assert cli.main([*dc, "--lang-noise", "0.03", "--out", str(tmp_path / "dc")]) == 0
