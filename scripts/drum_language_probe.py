@@ -147,12 +147,12 @@ def main() -> int:
         },
     }
     print(f"{len(test_texts)} held-out phrasings, counts 1-5")
+    train_sets = {name: embedded(table)[:2] for name, table in sets.items()}  # encoded once
     for view, transform in views.items():
         if len(views) > 1:
             print(f"-- {view}" + (" (the sentence embedding itself)" if view == "embedding"
                                   else f" of {args.checkpoint}"))  # fmt: skip
-        for name, table in sets.items():
-            train_x, train_y, _ = embedded(table)
+        for name, (train_x, train_y) in train_sets.items():
             predictors = readers(transform(train_x), train_y)
             for reader, predict in predictors.items():
                 guess = predict(transform(test_x))
