@@ -115,4 +115,5 @@ def transition_options(task: str) -> dict[str, Any]:
         "prev_noise": options.prev_noise,
         "align_previous": options.align_previous,
         "lang_noise": options.lang_noise,
+        "own_language": options.own_language,
     }

@@ -74,6 +74,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "to unit length) (default: the task's preset; 0 trains as the paper does)",
     )
     p.add_argument(
+        "--own-language",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="diff_control only: the transition model reads the instruction through a "
+        "trainable language projection of its own, started as a copy of the base's frozen one "
+        "(default: the task's preset; off trains as the paper does; evaluate without --fast)",
+    )
+    p.add_argument(
         "--align-previous",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -236,6 +244,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--lang-noise should be in [0, 1). Got {args.lang_noise}.")
     if args.align_previous is not None and args.method != "diff_control":
         raise CliError("--align-previous only applies to --method diff_control.")
+    if args.own_language is not None and args.method != "diff_control":
+        raise CliError("--own-language only applies to --method diff_control.")
     if (args.own_prev_from or args.own_prev_prob is not None) and args.method != "diff_control":
         raise CliError("--own-prev-from and --own-prev-prob only apply to --method diff_control.")
     if args.own_prev_prob is not None and not args.own_prev_from:
@@ -315,6 +325,8 @@ def run(args: argparse.Namespace) -> int:
             options["lang_noise"] = args.lang_noise
         if args.align_previous is not None:
             options["align_previous"] = args.align_previous
+        if args.own_language is not None:
+            options["own_language"] = args.own_language
         from policy.errors import ConfigError
 
         # the transition model is trained, and evaluated, with the offset this run's windows
@@ -380,6 +392,11 @@ def _start_from(policy, directory: str, task_name: str) -> dict:
         )
     theirs = source.state_dict()
     mine = policy.state_dict()
+    # A transition model without a language projection of its own starts this run's (a copy
+    # of the base's, as from_base made it) from where the base's reading is.
+    own = {k for k in mine if k.startswith("transition.lang.")}
+    if own and not own & set(theirs):
+        theirs = {**theirs, **{k: mine[k] for k in own}}
     if set(theirs) != set(mine) or any(theirs[k].shape != mine[k].shape for k in mine):
         raise CliError(f"--init-from: {directory} is a Diff-Control of another architecture.")
     frozen = {name for name, p in policy.named_parameters() if not p.requires_grad}

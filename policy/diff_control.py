@@ -32,6 +32,14 @@ to its own length (the embeddings are unit vectors). A phrasing no demonstration
 nearby point of the same sphere; the noise trains the transition model to read the
 neighbourhood of its training phrasings rather than the points. 0 (the default) trains as the
 paper does.
+
+Its own language projection (`DiffControlOptions.own_language`, this project's addition for the
+drum's held-out phrasings): in the paper both networks read the observation through the base's
+encoder, whose language projection (`ObservationEncoder.lang`, 384 -> 32) is frozen in stage
+two. With this option the transition model reads the sentence embedding through a projection
+of its own (`transition.lang`, the same shape, started as a copy of the base's and trained with
+it), in place of the base's: the base is unchanged, and a new Diff-Control predicts exactly
+what one without the option does until it trains. False (the default) is the paper's.
 """
 
 from __future__ import annotations
@@ -65,12 +73,16 @@ class DiffControlOptions(DiffusionOptions):
         align_previous: the transition model also reads the previous window moved h steps
             earlier, in line with the window it conditions (`policy.controlnet.AlignedPrevious`);
             False reads it as the paper does.
+        own_language: the transition model reads the instruction through a trainable language
+            projection of its own (started as a copy of the base's) instead of the base's frozen
+            one; False reads it as the paper does. Needs an instruction (lang_dim).
     """
 
     blind_transition_prob: float = 0.0
     prev_noise: float = 0.0
     align_previous: bool = False
     lang_noise: float = 0.0
+    own_language: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -105,6 +117,12 @@ class DiffControlPolicy(DiffusionPolicy):
             )
         shift = config.execution_horizon if self.options.align_previous else 0
         self.transition = ControlNet1D(self.unet, config.action_dim, align_shift=shift)
+        if self.options.own_language:
+            if config.lang_dim is None:
+                raise ConfigError("own_language needs a task with an instruction (lang_dim).")
+            # registered inside the transition model: trained with it, frozen with nothing else
+            self.transition.add_module("lang", torch.nn.Linear(config.lang_dim, config.lang_features))
+            self.transition.lang.load_state_dict(self.obs_encoder.lang.state_dict())
         self.freeze_base()
 
     @classmethod
@@ -127,6 +145,8 @@ class DiffControlPolicy(DiffusionPolicy):
         missing, unexpected = policy.load_state_dict(base.state_dict(), strict=False)
         assert not unexpected and all(k.startswith("transition.") for k in missing)
         policy.transition.copy_from_base(policy.unet)
+        if policy.options.own_language:
+            policy.transition.lang.load_state_dict(policy.obs_encoder.lang.state_dict())
         policy.freeze_base()
         return policy
 
@@ -151,6 +171,34 @@ class DiffControlPolicy(DiffusionPolicy):
                 scale = lang.norm(dim=-1, keepdim=True) / noisy.norm(dim=-1, keepdim=True)
                 batch = {**batch, "lang": noisy * scale}
         return super().compute_loss(batch)
+
+    def encode_obs(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, obs_dim) features; with `own_language`, (B, obs_dim + lang_features): the base's
+        features followed by the transition model's own reading of the instruction."""
+        feature = super().encode_obs(obs)
+        if not self.options.own_language:
+            return feature
+        return torch.cat([feature, self.transition.lang(obs["lang"])], dim=-1)
+
+    def predict_noise(
+        self,
+        sample: torch.Tensor,
+        timestep: torch.Tensor,
+        obs_feature: torch.Tensor,
+        prev_norm: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        if not self.options.own_language:
+            return super().predict_noise(sample, timestep, obs_feature, prev_norm)
+        # The language features are the last slice of the encoder's output; the transition
+        # model's FiLM vector has its own reading there, the base's keeps the base's.
+        n_obs, n_lang = self.obs_encoder.out_dim, self.config.lang_features
+        base_feature = obs_feature[:, :n_obs]
+        own_feature = torch.cat([obs_feature[:, : n_obs - n_lang], obs_feature[:, n_obs:]], -1)
+        cond = self.unet.condition(timestep, base_feature)
+        control = None
+        if prev_norm is not None:
+            control = self.transition(sample, prev_norm, self.unet.condition(timestep, own_feature))
+        return self.unet(sample, timestep, base_feature, control, cond=cond)
 
     def control(
         self,

@@ -636,6 +636,11 @@ class FastSampler:
             raise ConfigError(
                 f"Unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}."
             )
+        if getattr(policy.options, "own_language", False):
+            raise ConfigError(
+                "The fast path does not run a transition model with its own language "
+                "projection (own_language); run it without --fast."
+            )
         auto = backend == "auto"
         if auto:
             backend = _auto_backend(cache_dir)

@@ -310,3 +310,40 @@ def test_own_previous_windows_need_the_datasets_window_and_horizon(base):
     ds = WindowDataset(np.zeros((20, 2), np.float32), np.array([20]), window=8, execution_horizon=2)
     with pytest.raises(ConfigError, match="h=4"):
         own_previous_windows(dc, ds)
+
+
+# ---- a language projection of the transition model's own ------------------------------------
+
+
+def test_own_language_starts_as_the_base_reading_and_only_the_transition_reads_it():
+    """A new Diff-Control with its own language projection predicts what one without it does
+    (the projection starts as a copy of the base's); the projection trains with the transition
+    model; changed, it steers the transition model and leaves the base alone."""
+    lang_base = trained_like_base(lang_dim=384)
+    plain = _moved(DiffControlPolicy.from_base(lang_base))
+    own = DiffControlPolicy.from_base(lang_base, own_language=True)
+    own.load_state_dict({**own.state_dict(), **plain.state_dict()})  # the same transition model
+    assert own.transition.lang.weight.requires_grad
+    assert not own.obs_encoder.lang.weight.requires_grad
+    assert any(p is own.transition.lang.weight for p in own.trainable_parameters())
+    batch = random_batch(own.config, batch=6)
+    batch["lang"] = torch.randn(6, 384)
+    obs = {k: v for k, v in batch.items() if k not in ("action", "prev_action")}
+    for p in (plain, own):
+        p.eval()
+
+    def windows(policy, prev=batch["prev_action"]):
+        g = torch.Generator().manual_seed(3)
+        return policy.sample(obs, prev_action=prev, generator=g, steps=4, sampler="ddim")
+
+    torch.testing.assert_close(windows(own), windows(plain))
+    with torch.no_grad():
+        own.transition.lang.weight.add_(torch.randn_like(own.transition.lang.weight))
+    assert not torch.allclose(windows(own), windows(plain), atol=1e-4)
+    # Without a previous window only the base runs: its reading is still the base's own.
+    torch.testing.assert_close(windows(own, None), windows(plain, None))
+
+
+def test_own_language_needs_an_instruction(base):
+    with pytest.raises(ConfigError, match="own_language needs a task with an instruction"):
+        DiffControlPolicy.from_base(trained_like_base(lang_dim=None), own_language=True)

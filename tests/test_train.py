@@ -615,3 +615,39 @@ def test_train_lang_noise_reaches_the_transition_models_options(tmp_path, capsys
         assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and message in err, err
+
+
+def test_train_own_language_fine_tunes_a_transition_model_without_one(
+    tmp_path, capsys, monkeypatch
+):
+    """--own-language with --init-from a Diff-Control that reads the base's projection: the
+    new projection starts as the base's, the rest as that checkpoint's, and it is saved."""
+    import policy.train
+    from app import cli
+    from policy.checkpoint import load_checkpoint
+
+    train = _tiny_drum(tmp_path)
+    assert cli.main([*train, "--method", "diffusion_policy", "--out", str(tmp_path / "dp")]) == 0
+    dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
+    assert cli.main([*dc, "--lr", "0.05", "--out", str(tmp_path / "dc")]) == 0
+    started = []
+    real_train = policy.train.train
+
+    def recording_train(pol, *args, **kwargs):
+        started.append({k: v.clone() for k, v in pol.state_dict().items()})
+        return real_train(pol, *args, **kwargs)
+
+    monkeypatch.setattr(policy.train, "train", recording_train)
+    own = [*dc, "--own-language", "--init-from", str(tmp_path / "dc")]
+    assert cli.main([*own, "--out", str(tmp_path / "own")]) == 0
+    source, tuned = load_checkpoint(tmp_path / "dc"), load_checkpoint(tmp_path / "own")
+    assert tuned.options.own_language and not source.options.own_language
+    start = started[-1]
+    torch.testing.assert_close(start["transition.lang.weight"], source.obs_encoder.lang.weight)
+    for name, value in source.state_dict().items():
+        torch.testing.assert_close(start[name], value, msg=name)
+    assert not torch.equal(tuned.transition.lang.weight, start["transition.lang.weight"])
+    capsys.readouterr()
+    argv = [*train, "--method", "image_bc", "--own-language", "--out", str(tmp_path / "bad")]
+    assert cli.main(argv) == 2
+    assert "only applies to --method diff_control" in capsys.readouterr().err
