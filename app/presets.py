@@ -116,4 +116,5 @@ def transition_options(task: str) -> dict[str, Any]:
         "align_previous": options.align_previous,
         "lang_noise": options.lang_noise,
         "own_language": options.own_language,
+        "paraphrase_weight": options.paraphrase_weight,
     }

@@ -82,6 +82,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(default: the task's preset; off trains as the paper does; evaluate without --fast)",
     )
     p.add_argument(
+        "--paraphrase-weight",
+        type=float,
+        metavar="W",
+        help="diff_control with --own-language and --resample-phrasings: weight of a loss that "
+        "asks the transition model's language projection to read two phrasings of the same "
+        "meaning alike (default: the task's preset, 0)",
+    )
+    p.add_argument(
         "--align-previous",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -246,6 +254,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--align-previous only applies to --method diff_control.")
     if args.own_language is not None and args.method != "diff_control":
         raise CliError("--own-language only applies to --method diff_control.")
+    if args.paraphrase_weight is not None and not args.paraphrase_weight >= 0:
+        raise CliError(f"--paraphrase-weight should be 0 or more. Got {args.paraphrase_weight}.")
     if (args.own_prev_from or args.own_prev_prob is not None) and args.method != "diff_control":
         raise CliError("--own-prev-from and --own-prev-prob only apply to --method diff_control.")
     if args.own_prev_prob is not None and not args.own_prev_from:
@@ -327,6 +337,14 @@ def run(args: argparse.Namespace) -> int:
             options["align_previous"] = args.align_previous
         if args.own_language is not None:
             options["own_language"] = args.own_language
+        if args.paraphrase_weight is not None:
+            options["paraphrase_weight"] = args.paraphrase_weight
+        if options.get("paraphrase_weight", 0) > 0:
+            if getattr(dataset, "lang_bank", None) is None:
+                raise CliError(
+                    "--paraphrase-weight needs phrasings to pair: add --resample-phrasings."
+                )
+            dataset.paraphrase_pairs = True
         from policy.errors import ConfigError
 
         # the transition model is trained, and evaluated, with the offset this run's windows

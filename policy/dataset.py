@@ -135,6 +135,9 @@ class WindowDataset:
         self.lang_bank: torch.Tensor | None = None
         self.lang_choices: torch.Tensor | None = None
         self.lang_choice_counts: torch.Tensor | None = None
+        # With resampled phrasings, each batch also holds `lang_alt`, another phrasing of the
+        # same meaning (Diff-Control's paraphrase loss reads it).
+        self.paraphrase_pairs = False
         self.own_prev: torch.Tensor | None = None
         self.own_prev_prob = 0.0
 
@@ -270,6 +273,9 @@ class WindowDataset:
             episode = self.episode_of_step[t]
             pick = (torch.rand(len(t)) * self.lang_choice_counts[episode]).long()
             out["lang"] = self.lang_bank[self.lang_choices[episode, pick]]
+            if self.paraphrase_pairs:  # a second phrasing of the same meaning, drawn apart
+                pick = (torch.rand(len(t)) * self.lang_choice_counts[episode]).long()
+                out["lang_alt"] = self.lang_bank[self.lang_choices[episode, pick]]
         elif self.lang is not None:
             out["lang"] = self.lang[self.episode_of_step[t]]
         if self.target_pos is not None:

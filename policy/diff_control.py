@@ -76,6 +76,9 @@ class DiffControlOptions(DiffusionOptions):
         own_language: the transition model reads the instruction through a trainable language
             projection of its own (started as a copy of the base's) instead of the base's frozen
             one; False reads it as the paper does. Needs an instruction (lang_dim).
+        paraphrase_weight: with own_language, the weight of a loss that asks that projection
+            to read two phrasings of the same meaning (a batch's ``lang`` and ``lang_alt``)
+            alike (`paraphrase_spread`); 0 for none.
     """
 
     blind_transition_prob: float = 0.0
@@ -83,6 +86,7 @@ class DiffControlOptions(DiffusionOptions):
     align_previous: bool = False
     lang_noise: float = 0.0
     own_language: bool = False
+    paraphrase_weight: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -98,6 +102,11 @@ class DiffControlOptions(DiffusionOptions):
         if not 0.0 <= self.lang_noise < 1.0:
             raise ConfigError(
                 f"`lang_noise` should be in [0, 1). Got lang_noise={self.lang_noise}."
+            )
+        if self.paraphrase_weight < 0 or (self.paraphrase_weight > 0 and not self.own_language):
+            raise ConfigError(
+                "`paraphrase_weight` should be 0, or positive with own_language. "
+                f"Got paraphrase_weight={self.paraphrase_weight}, own_language={self.own_language}."
             )
 
 
@@ -170,7 +179,20 @@ class DiffControlPolicy(DiffusionPolicy):
                 noisy = lang + self.options.lang_noise * torch.randn_like(lang)
                 scale = lang.norm(dim=-1, keepdim=True) / noisy.norm(dim=-1, keepdim=True)
                 batch = {**batch, "lang": noisy * scale}
-        return super().compute_loss(batch)
+        loss = super().compute_loss(batch)
+        if self.training and self.options.paraphrase_weight > 0 and "lang_alt" in batch:
+            loss = loss + self.options.paraphrase_weight * self.paraphrase_spread(batch)
+        return loss
+
+    def paraphrase_spread(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """How far apart the transition model's projection puts two phrasings of one meaning
+        (``lang``, ``lang_alt``), over how far apart it puts the batch's phrasings in general
+        (each against another row's): scale-free, so that shrinking the projection does not
+        lower it. The loss of `paraphrase_weight`."""
+        read = self.transition.lang
+        a, b = read(batch["lang"]), read(batch["lang_alt"])
+        other = a.roll(1, dims=0)
+        return ((a - b) ** 2).mean() / (((a - other) ** 2).mean() + 1e-8)
 
     def encode_obs(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, obs_dim) features; with `own_language`, (B, obs_dim + lang_features): the base's

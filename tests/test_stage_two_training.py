@@ -347,3 +347,32 @@ def test_own_language_starts_as_the_base_reading_and_only_the_transition_reads_i
 def test_own_language_needs_an_instruction(base):
     with pytest.raises(ConfigError, match="own_language needs a task with an instruction"):
         DiffControlPolicy.from_base(trained_like_base(lang_dim=None), own_language=True)
+
+
+def test_the_paraphrase_loss_pulls_one_meanings_phrasings_together():
+    """With paraphrase_weight the loss adds the projection's spread between two phrasings of
+    one meaning over its spread in general; its gradient reaches only the transition model's
+    own projection, and it needs own_language."""
+    lang_base = trained_like_base(lang_dim=384)
+    own = DiffControlPolicy.from_base(lang_base, own_language=True, paraphrase_weight=2.0)
+    plain = DiffControlPolicy.from_base(lang_base, own_language=True)
+    batch = random_batch(own.config, batch=8)
+    meaning = torch.randn(8, 384)
+    batch["lang"] = meaning + 0.1 * torch.randn(8, 384)
+    same = {**batch, "lang_alt": batch["lang"].clone()}
+    apart = {**batch, "lang_alt": meaning + 0.1 * torch.randn(8, 384)}
+    own.train(), plain.train()
+    assert own.paraphrase_spread(same).item() == 0.0
+    spread = own.paraphrase_spread(apart)
+    assert 0 < spread.item() < 1  # nearer each other than to the other rows
+    torch.manual_seed(2)
+    with_pair = own.compute_loss(apart)
+    torch.manual_seed(2)
+    without = plain.compute_loss(apart)
+    torch.testing.assert_close(with_pair, without + 2.0 * spread)
+    own.zero_grad()
+    own.paraphrase_spread(apart).backward()
+    assert own.transition.lang.weight.grad.abs().sum() > 0
+    assert own.obs_encoder.lang.weight.grad is None
+    with pytest.raises(ConfigError, match="paraphrase_weight"):
+        DiffControlOptions(paraphrase_weight=1.0)

@@ -651,3 +651,43 @@ def test_train_own_language_fine_tunes_a_transition_model_without_one(
     argv = [*train, "--method", "image_bc", "--own-language", "--out", str(tmp_path / "bad")]
     assert cli.main(argv) == 2
     assert "only applies to --method diff_control" in capsys.readouterr().err
+
+
+def test_train_paraphrase_weight_pairs_phrasings_of_one_count(tmp_path, capsys, monkeypatch):
+    """--paraphrase-weight: stage two's batches hold a second phrasing of each row's count
+    (`lang_alt`), the loss reads it, the option is saved; without --resample-phrasings or
+    --own-language it is one line."""
+    from app import cli
+    from policy.checkpoint import load_checkpoint
+    from policy.diff_control import DiffControlPolicy
+
+    data = str(tmp_path / "drum.zarr")
+    collect = ["collect", "--task", "drum", "--counts", "2,4", "--episodes", "2"]
+    assert cli.main([*collect, "--image-size", "32", "--no-progress", "--out", data]) == 0
+    train = ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
+    assert cli.main([*train, "--method", "diffusion_policy", "--out", str(tmp_path / "dp")]) == 0
+    dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
+    seen = []
+    real = DiffControlPolicy.paraphrase_spread
+
+    def recording(self, batch):
+        seen.append((batch["lang"].clone(), batch["lang_alt"].clone()))
+        return real(self, batch)
+
+    monkeypatch.setattr(DiffControlPolicy, "paraphrase_spread", recording)
+    pair = ["--own-language", "--paraphrase-weight", "0.5", "--resample-phrasings"]
+    assert cli.main([*dc, *pair, "--out", str(tmp_path / "dc")]) == 0
+    assert load_checkpoint(tmp_path / "dc").options.paraphrase_weight == 0.5
+    assert len(seen) == 2  # one per step
+    lang, alt = seen[0]
+    assert lang.shape == alt.shape and not torch.equal(lang, alt)
+    capsys.readouterr()
+    bad = [
+        ([*dc, "--own-language", "--paraphrase-weight", "0.5"], "add --resample-phrasings"),
+        ([*dc, "--paraphrase-weight", "0.5", "--resample-phrasings"], "own_language"),
+        ([*dc, *pair[:2], "-1", "--resample-phrasings"], "should be 0 or more"),
+    ]
+    for i, (argv, message) in enumerate(bad):
+        assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
