@@ -19,7 +19,8 @@ It prints one line per training set and reader, then each held-out phrasing a re
 wrong. It trains nothing else and needs no checkpoint; about ten seconds on a CPU. With
 ``--checkpoint`` it also probes the sentence as that policy's networks first see it: through
 each language projection of its observation encoders (``ObservationEncoder.lang``, 384 to 32
-values in the drum presets; Diff-Control's transition model reads the frozen base's), the
+values in the drum presets; Diff-Control's transition model reads the frozen base's, or with
+``own_language`` its own ``transition.lang``, which is probed too), the
 projected vectors scaled to unit length so that every reader compares directions, as it does
 for the embeddings.
 """
@@ -78,22 +79,28 @@ def readers(train_x: np.ndarray, train_y: np.ndarray):
 
 def language_projections(policy) -> dict:
     """name -> function from (M, L) embeddings to (M, F) unit vectors, one per observation
-    encoder of `policy` that reads language."""
+    encoder of `policy` that reads language, and the transition model's own projection where
+    it has one (`DiffControlOptions.own_language`)."""
     import torch
 
     from policy.obs_encoder import ObservationEncoder
 
     found = {}
+    layers = []
     for name, module in policy.named_modules():
-        if not isinstance(module, ObservationEncoder) or module.lang is None:
-            continue
+        if isinstance(module, ObservationEncoder) and module.lang is not None:
+            layers.append((f"{name}.lang" if name else "lang", module.lang))
+    own = getattr(getattr(policy, "transition", None), "lang", None)
+    if own is not None:  # Diff-Control's own_language: the transition model's projection
+        layers.append(("transition.lang", own))
+    for name, module in layers:
 
-        def project(x: np.ndarray, layer=module.lang) -> np.ndarray:
+        def project(x: np.ndarray, layer=module) -> np.ndarray:
             with torch.no_grad():
                 y = layer(torch.as_tensor(x, dtype=layer.weight.dtype)).double().numpy()
             return y / np.linalg.norm(y, axis=1, keepdims=True)
 
-        found[f"{name}.lang" if name else "lang"] = project
+        found[name] = project
     return found
 
 

@@ -66,3 +66,22 @@ def test_a_checkpoint_it_cannot_use_gets_one_line(tmp_path, capsys, monkeypatch)
         err = capsys.readouterr().err
         assert err.startswith("error:") and len(err.strip().splitlines()) == 1, err
         assert words in err, err
+
+
+def test_a_transition_model_with_its_own_projection_is_probed_through_it():
+    import torch
+
+    from policy.diff_control import DiffControlPolicy
+    from tests.policy_helpers import trained_like_base
+
+    m = load_script("drum_language_probe")
+    dc = DiffControlPolicy.from_base(trained_like_base(lang_dim=384), own_language=True)
+    with torch.no_grad():
+        dc.transition.lang.weight.add_(torch.randn_like(dc.transition.lang.weight))
+    projections = m.language_projections(dc)
+    assert set(projections) == {"obs_encoder.lang", "transition.lang"}
+    x = np.random.default_rng(1).normal(size=(3, 384))
+    with torch.no_grad():
+        want = dc.transition.lang(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
+    want /= np.linalg.norm(want, axis=1, keepdims=True)
+    np.testing.assert_allclose(projections["transition.lang"](x), want, rtol=1e-5, atol=1e-6)
