@@ -130,7 +130,9 @@ class DiffControlPolicy(DiffusionPolicy):
             if config.lang_dim is None:
                 raise ConfigError("own_language needs a task with an instruction (lang_dim).")
             # registered inside the transition model: trained with it, frozen with nothing else
-            self.transition.add_module("lang", torch.nn.Linear(config.lang_dim, config.lang_features))
+            self.transition.add_module(
+                "lang", torch.nn.Linear(config.lang_dim, config.lang_features)
+            )
             self.transition.lang.load_state_dict(self.obs_encoder.lang.state_dict())
         self.freeze_base()
 

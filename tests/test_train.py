@@ -546,12 +546,26 @@ def test_train_resample_phrasings_overrides_the_preset_and_is_recorded(
     assert "drum task only" in capsys.readouterr().err
 
 
+def _record_starting_weights(monkeypatch) -> list[dict]:
+    """Patch `policy.train.train` to keep each run's weights as training begins."""
+    import policy.train
+
+    started = []
+    real_train = policy.train.train
+
+    def recording_train(pol, *args, **kwargs):
+        started.append({k: v.clone() for k, v in pol.state_dict().items()})
+        return real_train(pol, *args, **kwargs)
+
+    monkeypatch.setattr(policy.train, "train", recording_train)
+    return started
+
+
 def test_train_init_from_starts_stage_two_from_a_trained_transition_model(
     tmp_path, capsys, monkeypatch
 ):
     """--init-from DIR: stage two begins at that Diff-Control's weights (a fine-tune), records
     it, and refuses a checkpoint that is not a Diff-Control on this --base in one line."""
-    import policy.train
     from app import cli
     from policy.checkpoint import load_checkpoint, read_checkpoint_config
 
@@ -562,14 +576,7 @@ def test_train_init_from_starts_stage_two_from_a_trained_transition_model(
     dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
     assert cli.main([*dc, "--lr", "0.05", "--out", str(tmp_path / "dc")]) == 0
     trained = load_checkpoint(tmp_path / "dc").state_dict()
-    started = []
-    real_train = policy.train.train
-
-    def recording_train(pol, *args, **kwargs):
-        started.append({k: v.clone() for k, v in pol.state_dict().items()})
-        return real_train(pol, *args, **kwargs)
-
-    monkeypatch.setattr(policy.train, "train", recording_train)
+    started = _record_starting_weights(monkeypatch)
     init = ["--init-from", str(tmp_path / "dc")]
     assert cli.main([*dc, *init, "--out", str(tmp_path / "ft")]) == 0
     moved = [k for k in trained if k.startswith("transition.")]
@@ -622,7 +629,6 @@ def test_train_own_language_fine_tunes_a_transition_model_without_one(
 ):
     """--own-language with --init-from a Diff-Control that reads the base's projection: the
     new projection starts as the base's, the rest as that checkpoint's, and it is saved."""
-    import policy.train
     from app import cli
     from policy.checkpoint import load_checkpoint
 
@@ -630,14 +636,7 @@ def test_train_own_language_fine_tunes_a_transition_model_without_one(
     assert cli.main([*train, "--method", "diffusion_policy", "--out", str(tmp_path / "dp")]) == 0
     dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
     assert cli.main([*dc, "--lr", "0.05", "--out", str(tmp_path / "dc")]) == 0
-    started = []
-    real_train = policy.train.train
-
-    def recording_train(pol, *args, **kwargs):
-        started.append({k: v.clone() for k, v in pol.state_dict().items()})
-        return real_train(pol, *args, **kwargs)
-
-    monkeypatch.setattr(policy.train, "train", recording_train)
+    started = _record_starting_weights(monkeypatch)
     own = [*dc, "--own-language", "--init-from", str(tmp_path / "dc")]
     assert cli.main([*own, "--out", str(tmp_path / "own")]) == 0
     source, tuned = load_checkpoint(tmp_path / "dc"), load_checkpoint(tmp_path / "own")
