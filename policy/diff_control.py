@@ -130,10 +130,10 @@ class DiffControlPolicy(DiffusionPolicy):
             if config.lang_dim is None:
                 raise ConfigError("own_language needs a task with an instruction (lang_dim).")
             # registered inside the transition model: trained with it, frozen with nothing else
+            # (from_base copies the trained base's projection into it; a checkpoint loads its own)
             self.transition.add_module(
                 "lang", torch.nn.Linear(config.lang_dim, config.lang_features)
             )
-            self.transition.lang.load_state_dict(self.obs_encoder.lang.state_dict())
         self.freeze_base()
 
     @classmethod
@@ -219,9 +219,8 @@ class DiffControlPolicy(DiffusionPolicy):
         base_feature = obs_feature[:, :n_obs]
         own_feature = torch.cat([obs_feature[:, : n_obs - n_lang], obs_feature[:, n_obs:]], -1)
         cond = self.unet.condition(timestep, base_feature)
-        control = None
-        if prev_norm is not None:
-            control = self.transition(sample, prev_norm, self.unet.condition(timestep, own_feature))
+        own_cond = self.unet.condition(timestep, own_feature) if prev_norm is not None else None
+        control = self.control(sample, own_cond, prev_norm)
         return self.unet(sample, timestep, base_feature, control, cond=cond)
 
     def control(

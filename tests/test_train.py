@@ -455,6 +455,16 @@ def _tiny_drum(tmp_path) -> list[str]:
     return ["train", "--task", "drum", "--data", data, "--steps", "2", "--no-progress"]
 
 
+def _each_refused_in_one_line(bad, tmp_path, capsys) -> None:
+    """Every (argv, message) of `bad` exits 2 with that message as its one line of stderr."""
+    from app import cli
+
+    for i, (argv, message) in enumerate(bad):
+        assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
+
+
 def test_train_own_prev_from_gives_the_sampled_previous_windows_and_records_them(
     tmp_path, capsys, monkeypatch
 ):
@@ -500,10 +510,7 @@ def test_train_own_prev_from_gives_the_sampled_previous_windows_and_records_them
         ([*dc, *own, "--execution-horizon", "4"], "this run's windows are W=16, h=4"),
         ([*dc, "--own-prev-from", str(tmp_path / "nothing")], "nothing"),
     ]
-    for i, (argv, message) in enumerate(bad):
-        assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
-        err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and message in err, err
+    _each_refused_in_one_line(bad, tmp_path, capsys)
 
 
 def test_train_resample_phrasings_overrides_the_preset_and_is_recorded(
@@ -596,10 +603,7 @@ def test_train_init_from_starts_stage_two_from_a_trained_transition_model(
         ([*dc, "--init-from", str(tmp_path / "dp")], "not 'diff_control'"),
         ([*dc, "--init-from", str(tmp_path / "nothing")], "No checkpoint"),
     ]
-    for i, (argv, message) in enumerate(bad):
-        assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
-        err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and message in err, err
+    _each_refused_in_one_line(bad, tmp_path, capsys)
 
 
 def test_train_lang_noise_reaches_the_transition_models_options(tmp_path, capsys):
@@ -618,10 +622,7 @@ def test_train_lang_noise_reaches_the_transition_models_options(tmp_path, capsys
         ([*train, "--method", "image_bc", "--lang-noise", "0.03"], "only applies"),
         ([*dc, "--lang-noise", "1.5"], "should be in [0, 1)"),
     ]
-    for i, (argv, message) in enumerate(bad):
-        assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
-        err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and message in err, err
+    _each_refused_in_one_line(bad, tmp_path, capsys)
 
 
 def test_train_own_language_fine_tunes_a_transition_model_without_one(
@@ -686,7 +687,4 @@ def test_train_paraphrase_weight_pairs_phrasings_of_one_count(tmp_path, capsys, 
         ([*dc, "--paraphrase-weight", "0.5", "--resample-phrasings"], "own_language"),
         ([*dc, *pair[:2], "-1", "--resample-phrasings"], "should be 0 or more"),
     ]
-    for i, (argv, message) in enumerate(bad):
-        assert cli.main([*argv, "--out", str(tmp_path / f"bad{i}")]) == 2, message
-        err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and message in err, err
+    _each_refused_in_one_line(bad, tmp_path, capsys)
