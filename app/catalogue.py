@@ -176,6 +176,9 @@ class EvalRequest:
             is given (whose count it must be: `app.evaluate` reads it from the text).
         held_out: drum: draw each trial's instruction from the phrasings no demonstration
             uses (`scenes.drum_instructions.HELD_OUT_INSTRUCTIONS`).
+        ground: give the policy the training instruction each trial's instruction is read as
+            (`app.instructions.grounding`); False: the instruction's own embedding (the
+            ablation). Training instructions are read as themselves either way.
         asynchronous: robot tasks: replan asynchronously (`app.episode`): every window after
             the first arrives `delay_steps` control steps after its request and takes over at
             its action `delay_steps`, the previous window's actions running meanwhile.
@@ -195,6 +198,7 @@ class EvalRequest:
     video_dir: str | None = None
     count: int | None = None
     held_out: bool = False
+    ground: bool = True
     asynchronous: bool = False
     delay_steps: int | None = None
 
@@ -296,6 +300,8 @@ def _check_cosine(info: TaskInfo, req: EvalRequest) -> None:
         )
     if req.held_out:
         raise ValueError("--held-out applies to the drum, not cosine.")
+    if not req.ground:
+        raise ValueError("--no-grounding applies to duck and drum (cosine reads no text).")
 
 
 def _evaluate_cosine(info: TaskInfo, executor, req: EvalRequest) -> dict:

@@ -395,6 +395,9 @@ class EpisodeResult:
     steps: int
     instruction: str
     execution_gaps_cm: list[float] = field(default_factory=list)
+    #: the training instruction the policy was given instead of `instruction` (grounding);
+    #: None when it was given `instruction` itself
+    read_as: str | None = None
     progress: dict = field(default_factory=dict)
     #: what the schedule (or a caller) did: {"kind", "step", ...} per perturbation applied
     perturbations: list[dict] = field(default_factory=list)
@@ -421,6 +424,11 @@ class Episode:
             reset reads it too (the drum takes its strike count from it).
         encoder: the sentence encoder (default: `policy.language.get_text_encoder()`, loaded
             only if the driver reads language).
+        ground: give the policy the training instruction the instruction is read as
+            (`app.instructions.grounding`, `self.reading`) rather than the instruction's own
+            embedding; a training instruction is read as itself. False: the text's own
+            embedding (the ablation, `diffcontrol eval --no-grounding`; the demo, whose gate
+            has grounded it already).
         perturbations: the schedule, `Occlude` and `MoveDuck` items.
         observer: `observer(StepEvent)`, called after the reset and after every step.
         render_every_step: render every frame (videos); by default only the frames a replan
@@ -441,6 +449,7 @@ class Episode:
         *,
         instruction: str | None = None,
         encoder=None,
+        ground: bool = True,
         perturbations: Sequence[Perturbation] = (),
         observer: Callable[[StepEvent], None] | None = None,
         render_every_step: bool = False,
@@ -466,12 +475,20 @@ class Episode:
         self.unwrapped.set_occluded(False)
         self.instruction = instruction or self.unwrapped.instruction
         self.lang = None
+        #: what the instruction was read as (`policy.language.Reading`; None unless grounded)
+        self.reading = None
         if driver.reads_language:
             if encoder is None:
                 from policy.language import get_text_encoder
 
                 encoder = get_text_encoder()
-            self.lang = encoder.encode([self.instruction])[0]
+            given = self.instruction
+            if ground:
+                from app.instructions import grounding
+
+                self.reading = grounding(self.unwrapped.task, encoder).read(self.instruction)
+                given = self.reading.instruction
+            self.lang = encoder.encode([given])[0]
         driver.reset(env, self.seed)
         self.steps = 0
         self.done = False
@@ -620,6 +637,7 @@ class Episode:
             steps=self.steps,
             instruction=self.instruction,
             execution_gaps_cm=list(self._gaps),
+            read_as=self.reading.instruction if self.reading and self.reading.changed else None,
             progress=progress,
             perturbations=list(self._applied),
             late_windows=self.late_windows,
@@ -717,13 +735,14 @@ def run_episodes(
     instruction: str | None = None,
     perturbations: Sequence[Perturbation] = (),
     encoder=None,
+    ground: bool = True,
     progress: bool = False,
     desc: str = "episodes",
     asynchronous: bool = False,
     delay_steps: int | None = None,
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per seed, in one env made by `make_env()` (closed at the end);
-    `asynchronous` and `delay_steps` as `Episode`'s."""
+    `ground`, `asynchronous` and `delay_steps` as `Episode`'s."""
     from tqdm.auto import tqdm
 
     env = make_env()
@@ -735,6 +754,7 @@ def run_episodes(
                 seed,
                 instruction=instruction,
                 encoder=encoder,
+                ground=ground,
                 perturbations=perturbations,
                 asynchronous=asynchronous,
                 delay_steps=delay_steps,

@@ -70,6 +70,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="drum: draw each trial's instruction from the phrasings no demonstration uses",
     )
     p.add_argument(
+        "--no-grounding",
+        action="store_true",
+        help="duck/drum: give the policy the instruction's own embedding, not the training "
+        "instruction it is read as (the ablation of app.instructions.grounding; training "
+        "instructions are read as themselves either way)",
+    )
+    p.add_argument(
         "--denoising-steps",
         type=int,
         help="inference steps of the diffusion methods (default: the checkpoint's)",
@@ -141,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
         video_dir=args.video,
         count=_strike_count(args),
         held_out=args.held_out,
+        ground=not args.no_grounding,
         asynchronous=args.asynchronous,
         delay_steps=args.delay_steps,
     )

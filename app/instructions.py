@@ -18,6 +18,7 @@ instruction that works:
 from __future__ import annotations
 
 import re
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -216,3 +217,44 @@ def check_instruction(
         similarity,
         np.asarray(query, dtype=np.float32),
     )
+
+
+_GROUNDINGS: dict[tuple[str, int], tuple[object, object]] = {}
+_GROUNDINGS_LOCK = threading.Lock()
+
+
+def grounding(task: str, encoder=None):
+    """The task's `policy.language.InstructionGrounding`: what a typed or held-out
+    instruction is read as before a policy sees it.
+
+    The drum's reader is fitted on the twenty training phrasings of each count
+    (`TRAINING_INSTRUCTIONS`, recorded with the demonstrations, and
+    `EXTRA_TRAINING_INSTRUCTIONS`, which `--resample-phrasings` draws from; never the held-out
+    ones) and hands the policy the recorded phrasing of the count it reads, nearest to the
+    text. The duck has one meaning: the nearest of its recorded instructions. One per task
+    and encoder, fitted on first use (a fraction of a second).
+    """
+    from policy.language import InstructionGrounding, get_text_encoder
+    from scenes import task_config
+
+    encoder = get_text_encoder() if encoder is None else encoder
+    key = (task, id(encoder))
+    with _GROUNDINGS_LOCK:
+        found = _GROUNDINGS.get(key)
+        if found is not None and found[0] is encoder:
+            return found[1]
+        if task == "drum":
+            from scenes.drum_instructions import (
+                EXTRA_TRAINING_INSTRUCTIONS,
+                TRAINING_INSTRUCTIONS,
+            )
+
+            phrasings = {
+                n: TRAINING_INSTRUCTIONS[n] + EXTRA_TRAINING_INSTRUCTIONS[n]
+                for n in TRAINING_INSTRUCTIONS
+            }
+            made = InstructionGrounding(phrasings, TRAINING_INSTRUCTIONS, encoder)
+        else:
+            made = InstructionGrounding({task: task_config(task).instructions}, encoder=encoder)
+        _GROUNDINGS[key] = (encoder, made)  # the encoder is kept, so its id is not reused
+        return made

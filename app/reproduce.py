@@ -199,8 +199,13 @@ def checkpoint_fingerprint(task: str, method: str) -> dict:
 
 
 def _cache_path(cache: Path, piece: Piece, seed: int, fingerprint: str) -> Path:
+    # Held-out phrasings reach the policy through grounding (app.instructions.grounding, on
+    # by default since 2026-12-24): a piece cached before means another thing, so their names
+    # differ. Training phrasings are read as themselves, so those pieces stand.
+    switches = EXPERIMENTS[piece.kind][0] or {}
+    read = "-grounded" if switches.get("held_out") else ""
     return cache / (
-        f"{piece.kind}-{piece.task}-{piece.method}-n{piece.count}-s{seed}-{fingerprint}.json"
+        f"{piece.kind}-{piece.task}-{piece.method}-n{piece.count}-s{seed}{read}-{fingerprint}.json"
     )
 
 

@@ -111,6 +111,7 @@ def evaluate_task(
             request.video_dir,
             instruction=request.instruction,
             perturbations=perturbations,
+            ground=request.ground,
             progress=request.progress,
             desc=desc,
         )
@@ -121,6 +122,7 @@ def evaluate_task(
             seeds,
             instruction=request.instruction,
             perturbations=perturbations,
+            ground=request.ground,
             progress=request.progress,
             desc=desc,
             asynchronous=request.asynchronous,
@@ -139,6 +141,11 @@ def evaluate_task(
         metrics["target_hits"] = request.count
     if request.held_out:
         metrics["phrasings"] = "held_out"
+    if not request.ground:
+        metrics["grounding"] = "off"
+    read_as = {r.instruction: r.read_as for r in results if r.read_as is not None}
+    if read_as:  # what grounding handed the policy instead of the text
+        metrics["read_as"] = dict(sorted(read_as.items()))
     if request.move_duck:
         moves = [p for r in results for p in r.perturbations if p["kind"] == "move_duck"]
         metrics["duck_moves_cm"] = [

@@ -212,6 +212,7 @@ def record_episodes(
     instruction: str | None = None,
     perturbations=(),
     encoder=None,
+    ground: bool = True,
     progress: bool = False,
     desc: str = "episodes",
 ):
@@ -229,6 +230,7 @@ def record_episodes(
                 out_dir,
                 instruction=instruction,
                 encoder=encoder,
+                ground=ground,
                 perturbations=perturbations,
             )[0]
             for seed in tqdm(seeds, desc=desc, disable=not progress)

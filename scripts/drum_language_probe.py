@@ -9,8 +9,9 @@ from (twenty per count):
 
 - nearest neighbour: the count of the most similar training phrasing (cosine);
 - centroid: the count whose mean training embedding is most similar;
-- linear: a multinomial logistic regression (one linear layer, full-batch L-BFGS in torch),
-  the kind of map a policy's first layer can learn.
+- linear: a multinomial logistic regression (`policy.language.fit_linear_reader`: one linear
+  layer, full-batch L-BFGS in torch), the kind of map a policy's first layer can learn, and
+  the reader `app.instructions.grounding` puts in front of every drum policy.
 
     python scripts/drum_language_probe.py
     python scripts/drum_language_probe.py --checkpoint assets/checkpoints/drum/diff_control
@@ -35,45 +36,18 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-
-def linear_probe(train_x: np.ndarray, train_y: np.ndarray, weight_decay: float = 1e-3,
-                 seed: int = 0):  # fmt: skip
-    """Fit a multinomial logistic regression; returns a function from (M, D) to labels."""
-    import torch
-
-    torch.manual_seed(seed)
-    classes = np.unique(train_y)
-    index = {c: i for i, c in enumerate(classes)}
-    x = torch.as_tensor(train_x, dtype=torch.float64)
-    y = torch.as_tensor([index[c] for c in train_y])
-    layer = torch.nn.Linear(x.shape[1], len(classes)).double()
-    optimiser = torch.optim.LBFGS(layer.parameters(), max_iter=500, line_search_fn="strong_wolfe")
-
-    def closure():
-        optimiser.zero_grad()
-        loss = torch.nn.functional.cross_entropy(layer(x), y)
-        loss = loss + weight_decay * layer.weight.pow(2).sum()
-        loss.backward()
-        return loss
-
-    optimiser.step(closure)
-
-    def predict(test_x: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            scores = layer(torch.as_tensor(test_x, dtype=torch.float64))
-        return classes[scores.argmax(1).numpy()]
-
-    return predict
+from policy.language import fit_linear_reader  # noqa: E402
 
 
 def readers(train_x: np.ndarray, train_y: np.ndarray):
     """The three readers fitted on (N, D) unit embeddings and their labels."""
     labels = np.unique(train_y)
     centroids = np.stack([train_x[train_y == c].mean(0) for c in labels])
+    linear = fit_linear_reader(train_x, list(train_y))
     return {
         "nearest neighbour": lambda x: train_y[(x @ train_x.T).argmax(1)],
         "centroid": lambda x: labels[(x @ centroids.T).argmax(1)],
-        "linear": linear_probe(train_x, train_y),
+        "linear": lambda x: np.array(linear(x)),
     }
 
 

@@ -998,6 +998,35 @@ def test_typing_hit_the_drum_twice_makes_two_strikes_and_the_readout_says_2_of_2
         app.stop()
 
 
+def test_a_held_out_phrasing_is_read_as_a_training_one_and_the_panel_says_which():
+    """The policy is given the grounded instruction's embedding; the env the typed count."""
+    from app.instructions import grounding
+    from policy.language import get_text_encoder
+
+    app = DemoApp(
+        task="drum",
+        port=0,
+        stream_hz=5.0,
+        policies=PolicyBook(availability=fake_availability, loader=loader),
+    )
+    try:
+        panel, session = app.panel, app.session
+        panel.policy.value = "Diff-Control"
+        panel.compare.value = False
+        panel.instruction.value = "bang the drum 2 times"
+        want = grounding("drum").read("bang the drum 2 times").instruction
+        assert panel.on_run(), panel.feedback.content
+        assert f"Read as \u201c{want}\u201d" in panel.feedback.content
+        episode = session.run.episode
+        np.testing.assert_array_equal(episode.lang, get_text_encoder().encode([want])[0])
+        assert episode.unwrapped.target_hits == 2
+        click(panel.reset)
+        panel.instruction.value = want  # a training phrasing: given as it is, no "Read as"
+        assert panel.on_run() and "Read as" not in panel.feedback.content
+    finally:
+        app.stop()
+
+
 def test_compare_with_bid_sets_diff_control_against_bids_decision(duck):
     """Compare with = BID beside a running Diff-Control: BID's one decision from the same
     observation and previous window, its kept windows drawn; a method not offered is refused."""

@@ -19,7 +19,7 @@ import threading
 import numpy as np
 import viser
 
-from app.instructions import check_instruction
+from app.instructions import check_instruction, grounding
 from app.web.frame import Frame, Plan
 from app.web.overlays import EXECUTED_COLOR, PREVIOUS_COLOR, color_name
 from app.web.plot import WindowPlot
@@ -239,9 +239,23 @@ class Panel:
         self.feedback.content = check.message
         if not check.ok:
             return False
+        text = self.instruction.value.strip()
         method = LABEL_METHODS[self.policy.value.removesuffix(_UNAVAILABLE)]
+        embedding = check.embedding
+        if method != "expert":  # a policy is given the training instruction the text reads as
+            try:
+                reading = grounding(task, self.encoder()).read(text)
+                embedding = self.encoder().encode([reading.instruction])[0]
+            except Exception as exc:
+                self.feedback.content = f"The instruction could not be read: {exc}"
+                return False
+            if reading.changed:
+                self.feedback.content = (
+                    f"Read as \u201c{reading.instruction}\u201d, the training instruction "
+                    f"the policy is given (similarity {reading.similarity:.2f})."
+                )
         try:
-            session.request_run(method, self.instruction.value.strip(), check.embedding).result(60)
+            session.request_run(method, text, embedding).result(60)
         except Exception as exc:
             self.feedback.content = f"{check.message}\n\nCould not start: {exc}"
             return False

@@ -552,6 +552,7 @@ class Session:
             self.seed,
             instruction=instruction,
             encoder=encoder,
+            ground=embedding is None,  # the panel's embedding is of the grounded instruction
             asynchronous=self.asynchronous,
         )
         # What the person set up before pressing Run carries into the episode.
