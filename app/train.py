@@ -30,10 +30,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--init-from",
         metavar="DIR",
-        help="diff_control with --base only: start stage two from this trained Diff-Control "
-        "checkpoint's transition model (built on the same base) instead of the base's copy, "
-        "with a fresh optimiser and learning-rate schedule: a fine-tune, e.g. with "
-        "--resample-phrasings; config.json records it",
+        help="start from this trained checkpoint's weights, with a fresh optimiser and "
+        "learning-rate schedule (a fine-tune; config.json records it): diffusion_policy from a "
+        "Diffusion Policy, diff_control with --base from a Diff-Control's transition model "
+        "(built on the same base unless --init-transition-only) instead of the base's copy. "
+        "The temporal U-Net's weights do not depend on W, so --window may differ from the "
+        "checkpoint's",
+    )
+    p.add_argument(
+        "--init-transition-only",
+        action="store_true",
+        help="with diff_control --init-from: take only the transition model from DIR and put "
+        "it on --base, whose frozen weights may differ from DIR's base (e.g. a fine-tuned or "
+        "longer-window base)",
     )
     p.add_argument(
         "--blind-transition-prob",
@@ -231,11 +240,15 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(f"{flag} applies to the robot tasks (drum, duck), not the cosine toy.")
     if args.base and args.method != "diff_control":
         raise CliError("--base only applies to --method diff_control.")
-    if args.init_from and (args.method != "diff_control" or not args.base):
+    if args.init_from and args.method not in ("diff_control", "diffusion_policy"):
+        raise CliError("--init-from applies to --method diffusion_policy or diff_control.")
+    if args.init_from and args.method == "diff_control" and not args.base:
         raise CliError(
-            "--init-from applies to --method diff_control with --base (the base the "
-            "checkpoint was trained on)."
+            "--init-from with --method diff_control needs --base (the base the transition "
+            "model goes on)."
         )
+    if args.init_transition_only and not (args.init_from and args.method == "diff_control"):
+        raise CliError("--init-transition-only goes with --method diff_control --init-from DIR.")
     if args.blind_transition_prob is not None and args.method != "diff_control":
         raise CliError("--blind-transition-prob only applies to --method diff_control.")
     if args.blind_transition_prob is not None and not 0 <= args.blind_transition_prob < 1:
@@ -357,7 +370,9 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(str(exc)) from None
         meta = {"base_checkpoint": str(args.base or out / "base"), **data_meta}
         if args.init_from:
-            meta["init_from"] = _start_from(policy, args.init_from, args.task)
+            meta["init_from"] = _start_from(
+                policy, args.init_from, args.task, transition_only=args.init_transition_only
+            )
         _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
         if args.own_prev_from:
             meta["own_previous"] = _use_own_previous(args, dataset, device, rank)
@@ -372,6 +387,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         policy = fit(build_policy(config))
         meta = dict(data_meta)
+        if args.init_from:
+            meta["init_from"] = _start_diffusion_from(policy, args.init_from, args.task)
     if args.method != "diff_control":
         train_cfg = dataclasses.replace(train_cfg, keep_steps=tuple(args.keep_step))
     summary = train(
@@ -388,26 +405,47 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _start_from(policy, directory: str, task_name: str) -> dict:
-    """Load a trained Diff-Control's weights into `policy` (built on its --base); refuses a
-    checkpoint of another shape or one whose frozen base is not that base."""
-    import torch
-
+def _load_source(directory: str, method: str, task_name: str):
     from policy.checkpoint import load_checkpoint
     from policy.errors import PolicyError
 
     try:
-        source = load_checkpoint(directory, method="diff_control", task=task_name)
+        return load_checkpoint(directory, method=method, task=task_name)
     except PolicyError as exc:
         raise CliError(f"--init-from: {exc}") from None
-    if source.config.window != policy.config.window or (
-        source.config.execution_horizon != policy.config.execution_horizon
-    ):
-        raise CliError(
-            f"--init-from: {directory} has W = {source.config.window}, h = "
-            f"{source.config.execution_horizon}; this run W = {policy.config.window}, h = "
-            f"{policy.config.execution_horizon}."
-        )
+
+
+def _source_meta(source, directory: str, policy) -> dict:
+    meta = {"checkpoint": str(directory),
+            "training_steps": source.checkpoint_meta.get("training_steps")}  # fmt: skip
+    if source.config.window != policy.config.window:  # the U-Net's weights carried over
+        meta["window"] = source.config.window
+    return meta
+
+
+def _same_shapes(theirs: dict, mine: dict) -> bool:
+    return set(theirs) == set(mine) and all(theirs[k].shape == mine[k].shape for k in mine)
+
+
+def _start_diffusion_from(policy, directory: str, task_name: str) -> dict:
+    """Load a trained Diffusion Policy's weights into `policy` (a fine-tune; W may differ,
+    the normalisers are this run's data's); refuses one of another architecture."""
+    source = _load_source(directory, "diffusion_policy", task_name)
+    theirs, mine = source.state_dict(), policy.state_dict()
+    if not _same_shapes(theirs, mine):
+        raise CliError(f"--init-from: {directory} is a Diffusion Policy of another architecture.")
+    keep = {k: v for k, v in mine.items() if "normalizer" in k}  # fitted on this run's data
+    policy.load_state_dict({**theirs, **keep})
+    return _source_meta(source, directory, policy)
+
+
+def _start_from(policy, directory: str, task_name: str, transition_only: bool = False) -> dict:
+    """Load a trained Diff-Control's weights into `policy` (built on its --base); refuses a
+    checkpoint of another shape, or, unless `transition_only`, one whose frozen base is not
+    that base. W and h may differ from the checkpoint's (the weights do not depend on them)."""
+    import torch
+
+    source = _load_source(directory, "diff_control", task_name)
     theirs = source.state_dict()
     mine = policy.state_dict()
     # A transition model without a language projection of its own starts this run's (a copy
@@ -415,18 +453,21 @@ def _start_from(policy, directory: str, task_name: str) -> dict:
     own = {k for k in mine if k.startswith("transition.lang.")}
     if own and not own & set(theirs):
         theirs = {**theirs, **{k: mine[k] for k in own}}
-    if set(theirs) != set(mine) or any(theirs[k].shape != mine[k].shape for k in mine):
+    if not _same_shapes(theirs, mine):
         raise CliError(f"--init-from: {directory} is a Diff-Control of another architecture.")
     frozen = {name for name, p in policy.named_parameters() if not p.requires_grad}
+    if transition_only:  # --base's frozen weights and normalisers stay; the rest is DIR's
+        trainable = {name for name, p in policy.named_parameters() if p.requires_grad}
+        policy.load_state_dict({**mine, **{k: theirs[k] for k in trainable}})
+        return {**_source_meta(source, directory, policy), "transition_only": True}
     differ = [k for k in frozen if not torch.allclose(theirs[k], mine[k], rtol=1e-3, atol=1e-5)]
     if differ:
         raise CliError(
             f"--init-from: {directory} was trained on another base than --base (its "
-            f"{differ[0]} differs)."
+            f"{differ[0]} differs; --init-transition-only takes its transition model alone)."
         )
     policy.load_state_dict(theirs)
-    return {"checkpoint": str(directory), "training_steps": source.checkpoint_meta.get(
-        "training_steps")}  # fmt: skip
+    return _source_meta(source, directory, policy)
 
 
 def _use_own_previous(args, dataset, device, rank: int) -> dict:

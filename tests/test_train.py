@@ -597,12 +597,57 @@ def test_train_init_from_starts_stage_two_from_a_trained_transition_model(
     capsys.readouterr()
     other_base = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp1")]
     bad = [
-        ([*train, "--method", "diff_control", *init], "with --base"),
-        ([*dp, *init], "with --base"),
+        ([*train, "--method", "diff_control", *init], "needs --base"),
+        ([*dp, *init], "not 'diffusion_policy'"),
         ([*other_base, *init], "trained on another base"),
         ([*dc, "--init-from", str(tmp_path / "dp")], "not 'diff_control'"),
         ([*dc, "--init-from", str(tmp_path / "nothing")], "No checkpoint"),
     ]
+    _each_refused_in_one_line(bad, tmp_path, capsys)
+
+
+def test_train_init_from_carries_weights_to_a_longer_window(tmp_path, capsys, monkeypatch):
+    """--init-from on a Diffusion Policy (a fine-tune, here to W = 24 from W = 16: the temporal
+    U-Net's weights do not depend on W), and --init-transition-only: a Diff-Control's
+    transition model put on another base, whose frozen weights stay that base's."""
+    from app import cli
+    from policy.checkpoint import load_checkpoint, read_checkpoint_config
+
+    train = _tiny_drum(tmp_path)
+    dp = [*train, "--method", "diffusion_policy"]
+    assert cli.main([*dp, "--lr", "0.05", "--out", str(tmp_path / "dp")]) == 0
+    dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
+    assert cli.main([*dc, "--lr", "0.05", "--out", str(tmp_path / "dc")]) == 0
+    source_dp = load_checkpoint(tmp_path / "dp").state_dict()
+    source_dc = load_checkpoint(tmp_path / "dc").state_dict()
+    started = _record_starting_weights(monkeypatch)
+    long_dp = [*dp, "--window", "24", "--init-from", str(tmp_path / "dp")]
+    assert cli.main([*long_dp, "--out", str(tmp_path / "dp24")]) == 0
+    assert all(torch.equal(started[-1][k], v) for k, v in source_dp.items()), "not carried"
+    assert load_checkpoint(tmp_path / "dp24").config.window == 24
+    assert read_checkpoint_config(tmp_path / "dp24")["init_from"] == {
+        "checkpoint": str(tmp_path / "dp"), "training_steps": 2, "window": 16
+    }  # fmt: skip
+    base24 = load_checkpoint(tmp_path / "dp24").state_dict()
+    dc24 = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp24"), "--window",
+            "24", "--init-from", str(tmp_path / "dc")]  # fmt: skip
+    assert cli.main([*dc24, "--init-transition-only", "--out", str(tmp_path / "dc24")]) == 0
+    start = started[-1]
+    moved = [k for k in source_dc if k.startswith("transition.")]
+    assert moved and all(torch.equal(start[k], source_dc[k]) for k in moved)
+    assert all(torch.equal(start[f"base.{k}"], v) for k, v in base24.items()
+               if f"base.{k}" in start)  # fmt: skip
+    frozen_keys = [k for k in start if not k.startswith("transition.")]
+    assert any(not torch.equal(start[k], source_dc[k]) for k in frozen_keys)  # --base's
+    assert read_checkpoint_config(tmp_path / "dc24")["init_from"]["transition_only"] is True
+    capsys.readouterr()
+    bad = [
+        ([*dc24], "--init-transition-only takes its transition model alone"),
+        ([*dc, "--init-transition-only"], "goes with --method diff_control --init-from"),
+        ([*train, "--method", "image_bc", "--init-from", str(tmp_path / "dp")],
+         "diffusion_policy or diff_control"),
+        ([*dp, "--init-from", str(tmp_path / "dc")], "not 'diffusion_policy'"),
+    ]  # fmt: skip
     _each_refused_in_one_line(bad, tmp_path, capsys)
 
 
