@@ -972,18 +972,24 @@ def test_the_world_keeps_real_time_while_a_slow_policy_samples():
     assert factors[True] > 0.9 and factors[False] < 0.85, factors
 
 
-def test_typing_hit_the_drum_twice_makes_two_strikes_and_the_readout_says_2_of_2():
-    """The count in the instruction is the count struck: the episode's env asks for it."""
+def _drum_demo(policy: str) -> DemoApp:
+    """A drum demo with the tests' policies, `policy` selected and Compare off."""
     app = DemoApp(
         task="drum",
         port=0,
         stream_hz=5.0,
         policies=PolicyBook(availability=fake_availability, loader=loader),
     )
+    app.panel.policy.value = policy
+    app.panel.compare.value = False
+    return app
+
+
+def test_typing_hit_the_drum_twice_makes_two_strikes_and_the_readout_says_2_of_2():
+    """The count in the instruction is the count struck: the episode's env asks for it."""
+    app = _drum_demo("Expert")
     try:
         panel, session = app.panel, app.session
-        panel.policy.value = "Expert"
-        panel.compare.value = False
         panel.instruction.value = "hit the drum twice"
         assert panel.on_run(), panel.feedback.content
         wait_for(lambda: session.frame.status != "running", timeout=120, what="the run to end")
@@ -1003,16 +1009,9 @@ def test_a_held_out_phrasing_is_read_as_a_training_one_and_the_panel_says_which(
     from app.instructions import grounding
     from policy.language import get_text_encoder
 
-    app = DemoApp(
-        task="drum",
-        port=0,
-        stream_hz=5.0,
-        policies=PolicyBook(availability=fake_availability, loader=loader),
-    )
+    app = _drum_demo("Diff-Control")
     try:
         panel, session = app.panel, app.session
-        panel.policy.value = "Diff-Control"
-        panel.compare.value = False
         panel.instruction.value = "bang the drum 2 times"
         want = grounding("drum").read("bang the drum 2 times").instruction
         assert panel.on_run(), panel.feedback.content
