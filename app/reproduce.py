@@ -227,8 +227,15 @@ def _write_json(path: Path, data: dict) -> None:
 # ---- the drum sampling experiment (Fig. 8) --------------------------------------------------
 
 
-def hover_moments(image_size: int, seed: int | None = None) -> dict:
-    """Replay the drum expert for one episode and return its two hover moments.
+def hover_moments(
+    image_size: int,
+    seed: int | None = None,
+    window: int | None = None,
+    horizon: int | None = None,
+) -> dict:
+    """Replay the drum expert for one episode and return its two hover moments, with
+    windows of `window` actions cut `horizon` apart (default: the task's W and h; a policy's
+    own where it has others, as the drum's W = 24 diffusion policies do).
 
     "before": the step at which the expert issues its first strike (the arm still hovers);
     "after": the first step of its rest after the third strike. For each: the observation,
@@ -272,7 +279,9 @@ def hover_moments(image_size: int, seed: int | None = None) -> dict:
         "after": phases.index("rest"),
     }
     cfg = env.unwrapped.config
-    windows = WindowDataset(actions, [len(actions)], cfg.window, cfg.execution_horizon)
+    windows = WindowDataset(
+        actions, [len(actions)], window or cfg.window, horizon or cfg.execution_horizon
+    )
     out = {}
     for name, t in steps.items():
         batch = windows.batch(torch.tensor([t]))
@@ -378,7 +387,8 @@ def _run_piece(piece: Piece, seed: int, device: str, progress: bool, moments_for
 
     executor = load_executor(piece.task, piece.method, device=device, seed=seed)
     if piece.kind == "sampling":
-        moments = moments_for(executor.config.image_size or 96)
+        cfg = executor.config
+        moments = moments_for(cfg.image_size or 96, cfg.window, cfg.execution_horizon)
         return {
             "sampling": drum_sampling(executor, moments, piece.count, seed),
             "sampling_version": SAMPLING_VERSION,
@@ -446,12 +456,15 @@ def run(args: argparse.Namespace) -> int:
         for m in missing:
             print(f"not trained: {m} on {name}", file=sys.stderr)
 
-    moments_cache: dict[int, dict] = {}
+    moments_cache: dict[tuple[int, int, int], dict] = {}
 
-    def moments_for(image_size: int) -> dict:
-        if image_size not in moments_cache:
-            moments_cache[image_size] = hover_moments(image_size, seed=PROTOCOL.seed_offset + seed)
-        return moments_cache[image_size]
+    def moments_for(image_size: int, window: int, horizon: int) -> dict:
+        key = (image_size, window, horizon)
+        if key not in moments_cache:
+            moments_cache[key] = hover_moments(
+                image_size, seed=PROTOCOL.seed_offset + seed, window=window, horizon=horizon
+            )
+        return moments_cache[key]
 
     done: dict[Piece, dict] = {}
     started = time.time()

@@ -3,6 +3,13 @@ camera blocked at control step 20 of each, how many still end in success.
 
     python scripts/measure_occlusion_demo.py [--method diff_control] [--runs 10]
         [--first-seed 10000] [--occlude-at 20] [--samples 8] [--no-compare] [--json]
+        [--task duck|drum] [--instruction TEXT]
+
+The same for a typed instruction on the drum, the camera left alone ("hit the drum twice"
+should end in "2 of 2"):
+
+    python scripts/measure_occlusion_demo.py --task drum --occlude-at -1 \
+        --instruction "hit the drum twice"
 
 Each run does what a person at the page does: the episode is chosen (Reset to seed
 first_seed + i: evaluation seeds, never a demonstration's scene), Run starts the shipped
@@ -140,6 +147,8 @@ def one_run(
         "steps": frame.steps,
         "occluded_at_step": occluded_at,
         "occluded_at_end": bool(frame.occluded),
+        "hits": getattr(frame, "hits", None),
+        "target_hits": getattr(frame, "target_hits", None),
         "replans": frame.replans,
         "late_windows": frame.late_windows,
         "wall_s": round(time.monotonic() - start, 1),
@@ -153,6 +162,10 @@ def main(argv: list[str] | None = None) -> int:
         epilog=__doc__.split("\n\n", 1)[1],
     )
     parser.add_argument("--method", default="diff_control")
+    parser.add_argument("--task", default="duck", choices=("duck", "drum"))
+    parser.add_argument(
+        "--instruction", help="what is typed (default: the instruction the page opens with)"
+    )
     parser.add_argument("--runs", type=int, default=10)
     parser.add_argument("--first-seed", type=int, default=10_000)
     parser.add_argument("--occlude-at", type=int, default=20, help="control step (-1: never)")
@@ -182,6 +195,7 @@ def measure(args) -> dict:
     from app.web.session import Session
     from app.web.tasks import TASKS
     from policy.fast import set_inference_threads
+    from scenes import task_config
 
     if args.method not in METHOD_LABELS or args.method == "expert":
         names = ", ".join(m for m in METHOD_LABELS if m != "expert")
@@ -191,28 +205,41 @@ def measure(args) -> dict:
     from app.web.session import default_make_env
 
     gate = StepGate(default_make_env)
+    task = args.task
+    instruction = args.instruction or TASKS[task].first_instruction
+    if args.instruction is not None:  # refused as the panel refuses it
+        from app.instructions import check_instruction
+        from policy.language import get_text_encoder
+
+        view = TASKS[task]
+        check = check_instruction(
+            instruction, tuple(task_config(task).instructions), get_text_encoder(),
+            counts=view.counts, read_count=view.read_count, contrary=view.contrary,
+        )  # fmt: skip
+        if not check.ok:
+            raise MeasureError(check.message)
     session = Session(
-        "duck",
+        task,
         policies=PolicyBook(loader=partial(load_executor, fast=True)),
         make_env=gate.make_env,
     )
     session.start()
     try:
-        why = session.policies.available("duck").get(args.method)
+        why = session.policies.available(task).get(args.method)
         if why is not None:
-            raise MeasureError(f"{METHOD_LABELS[args.method]} cannot run on the duck: {why}.")
+            raise MeasureError(f"{METHOD_LABELS[args.method]} cannot run on the {task}: {why}.")
         try:
             session.set_options(num_samples=args.samples, compare=not args.no_compare)
         except ValueError as exc:
             raise MeasureError(str(exc)) from None
-        instruction = TASKS["duck"].first_instruction
         occlude_at = None if args.occlude_at < 0 else args.occlude_at
         runs = []
         for i in range(args.runs):
             row = one_run(session, gate, args.method, instruction, args.first_seed + i, occlude_at)
             runs.append(row)
+            hits = "" if row["hits"] is None else f"{row['hits']} of {row['target_hits']} hits; "
             print(
-                f"seed {row['seed']}: {row['status']} after {row['steps']} steps; occluded at step "
+                f"seed {row['seed']}: {row['status']} after {row['steps']} steps; {hits}occluded at step "
                 f"{row['occluded_at_step']}, {row['late_windows']} of {row['replans']} windows late, "
                 f"{row['wall_s']} s",
                 flush=True,
@@ -227,13 +254,15 @@ def measure(args) -> dict:
     )
     load_after = os.getloadavg()
     print(
-        f"{METHOD_LABELS[args.method]}, {when}: {wins} of "
+        f"{METHOD_LABELS[args.method]} on the {task}, {instruction!r}, {when}: {wins} of "
         f"{len(runs)} runs succeeded (seeds {args.first_seed}-{args.first_seed + len(runs) - 1}, "
         f"samples {args.samples}, compare {'off' if args.no_compare else 'on'}; "
         f"load average {load_before[0]:.1f} before, {load_after[0]:.1f} after, {os.cpu_count()} CPUs)"
     )
     return {
         "method": args.method,
+        "task": task,
+        "instruction": instruction,
         "occlude_at": args.occlude_at,
         "runs": runs,
         "successes": wins,

@@ -54,6 +54,23 @@ for task in $TASKS; do
     [ "$method" = diff_control ] && EXTRA=(--keep-step "$KEEP")
     "$DC" train --task "$task" --method "$method" --data "$DATA/$task.zarr" \
       --out "$RUNS/$task/$method" --half "${EXTRA[@]}"
+    if [ "$method" = diff_control ] && [ "$task" = drum ]; then
+      # The drum's diffusion policies ship with 24-step windows, fine-tuned from these W = 16
+      # runs (docs/evaluation.md, "A 24-step window as a fine-tune"); BID's weak model is the
+      # W = 24 fine-tune's step 1000. The base trains in float32 and is halved to ship.
+      "$DC" train --task drum --method diffusion_policy --data "$DATA/$task.zarr" --window 24 \
+        --init-from "$RUNS/drum/diff_control/base" --steps 4000 --lr 5e-4 --keep-step 1000 \
+        --out "$RUNS/drum/w24_dp"
+      "$DC" train --task drum --method diff_control --data "$DATA/$task.zarr" --window 24 \
+        --base "$RUNS/drum/w24_dp" --init-from "$RUNS/drum/diff_control" --init-transition-only \
+        --steps 12000 --lr 1e-3 --half --out "$RUNS/drum/w24_dc"
+      rm -rf assets/checkpoints/drum/diffusion_policy
+      python scripts/halve_checkpoint.py "$RUNS/drum/w24_dp" assets/checkpoints/drum/diffusion_policy
+      python scripts/halve_checkpoint.py "$RUNS/drum/w24_dp/step_1000" \
+        assets/checkpoints/drum/diffusion_policy/early
+      ship drum diff_control "$RUNS/drum/w24_dc"
+      continue
+    fi
     if [ "$method" = diff_control ]; then
       ship "$task" diffusion_policy "$RUNS/$task/diff_control/base"
       early="assets/checkpoints/$task/diffusion_policy/early"

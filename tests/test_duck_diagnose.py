@@ -122,8 +122,11 @@ def test_measure_occlusion_demo_refuses_bad_arguments_in_one_line(capsys):
     assert m.main(["--runs", "0"]) == 2
     assert m.main(["--first-seed", "-1"]) == 2
     assert m.main(["--method", "expert"]) == 2
+    # a typed instruction the panel would refuse is refused before any run
+    assert m.main(["--task", "drum", "--instruction", "hit the drum nineteen times"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 3 and all(line.startswith("error: ") for line in err)
+    assert len(err) == 4 and all(line.startswith("error: ") for line in err)
+    assert "cannot honour 19" in err[-1]
 
 
 def test_window_advance_is_measured_towards_the_duck_over_the_executed_steps():

@@ -75,11 +75,17 @@ def test_shipped_checkpoint_loads_and_produces_a_valid_window(path: Path, observ
     cfg = executor.config
     assert (cfg.method, cfg.task) == (method, task)
     window_size, horizon, action_dim = _task_shape(task)
-    assert (cfg.window, cfg.execution_horizon, cfg.action_dim) == (window_size, horizon, action_dim)
+    assert (cfg.execution_horizon, cfg.action_dim) == (horizon, action_dim)
+    if cfg.window != window_size:  # only a fine-tune to another W, from one of the task's W
+        meta = json.loads((path / "config.json").read_text())
+        assert meta.get("init_from", {}).get("window") == window_size, (
+            f"{path} has W = {cfg.window}, the task {window_size}, and records no fine-tune "
+            "from a checkpoint of the task's W"
+        )
 
     obs = observations(task, cfg.image_size or 96)
     window = executor.plan(obs)
-    assert window.shape == (window_size, action_dim)
+    assert window.shape == (cfg.window, action_dim)
     assert np.isfinite(window).all()
     # Every method clips to the normaliser's range before un-normalising; fp16 weights and
     # statistics round-trip within a hair of it.
