@@ -19,7 +19,10 @@ def test_halving_rounds_the_weights_and_keeps_how_it_was_trained(tmp_path, capsy
                     extra=extra)  # fmt: skip
     (tmp_path / "src" / "train_log.jsonl").write_text('{"step": 9, "loss": 0.5}\n')
     assert m.main([str(tmp_path / "src"), str(tmp_path / "half")]) == 0
-    meta, source = read_checkpoint_config(tmp_path / "half"), read_checkpoint_config(tmp_path / "src")
+    meta, source = (
+        read_checkpoint_config(tmp_path / "half"),
+        read_checkpoint_config(tmp_path / "src"),
+    )
     assert meta["weights_dtype"] == "float16" and source["weights_dtype"] == "float32"
     assert (meta["training_steps"], meta["dataset_fingerprint"]) == (9, "f" * 16)
     assert meta["init_from"] == extra["init_from"] and meta["train_config"]["half_weights"]
