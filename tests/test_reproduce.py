@@ -336,3 +336,15 @@ def test_sampling_pieces_cached_before_the_decisions_were_recorded_are_redone():
     assert stale_sampling(sampling, {"sampling_version": SAMPLING_VERSION - 1})
     assert not stale_sampling(sampling, {"sampling_version": SAMPLING_VERSION})
     assert not stale_sampling(evaluation, {"metrics": {}})
+
+
+def test_hover_moments_are_cut_with_the_policys_own_window():
+    """A W = 24 policy (the drum's shipped diffusion policies) is conditioned on 24-step
+    previous windows of the expert; by default the task's W (16)."""
+    from app.reproduce import hover_moments
+
+    for window in (None, 24):
+        moments = hover_moments(32, window=window, horizon=8)["moments"]
+        for m in moments.values():
+            assert m["prev_window"].shape == (window or 16, 7)
+            assert m["expert_window"].shape == (window or 16, 7)
