@@ -195,7 +195,6 @@ def measure(args) -> dict:
     from app.web.session import Session
     from app.web.tasks import TASKS
     from policy.fast import set_inference_threads
-    from scenes import task_config
 
     if args.method not in METHOD_LABELS or args.method == "expert":
         names = ", ".join(m for m in METHOD_LABELS if m != "expert")
@@ -208,14 +207,11 @@ def measure(args) -> dict:
     task = args.task
     instruction = args.instruction or TASKS[task].first_instruction
     if args.instruction is not None:  # refused as the panel refuses it
-        from app.instructions import check_instruction
+        from app import catalogue
         from policy.language import get_text_encoder
 
-        view = TASKS[task]
-        check = check_instruction(
-            instruction, tuple(task_config(task).instructions), get_text_encoder(),
-            counts=view.counts, read_count=view.read_count, contrary=view.contrary,
-        )  # fmt: skip
+        trained = tuple(catalogue.task(task).instructions)  # what the panel checks against
+        check = TASKS[task].check(instruction, trained, get_text_encoder())
         if not check.ok:
             raise MeasureError(check.message)
     session = Session(

@@ -19,7 +19,7 @@ import threading
 import numpy as np
 import viser
 
-from app.instructions import check_instruction, grounding
+from app.instructions import grounding
 from app.web.frame import Frame, Plan
 from app.web.overlays import EXECUTED_COLOR, PREVIOUS_COLOR, color_name
 from app.web.plot import WindowPlot
@@ -225,13 +225,8 @@ class Panel:
             self.feedback.content = "The cosine toy has no instruction: move the **Phase** slider."
             return False
         try:
-            check = check_instruction(
-                self.instruction.value,
-                self._instructions(task),
-                self.encoder(),
-                counts=TASKS[task].counts,
-                read_count=TASKS[task].read_count,
-                contrary=TASKS[task].contrary,
+            check = TASKS[task].check(
+                self.instruction.value, self._instructions(task), self.encoder()
             )
         except Exception as exc:  # the encoder could not load: say so, keep the server up
             self.feedback.content = f"The instruction could not be embedded: {exc}"

@@ -9,12 +9,16 @@ Every task-dependent branch of the demo lives here.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from scenes.drum_instructions import COUNTS, DEFAULT_COUNT, parse_hit_count
+
+if TYPE_CHECKING:
+    from app.instructions import InstructionCheck
 
 #: A drum window "strikes" if the tool tip goes below this height above the head (m); the
 #: hover pose between strikes is 7-10 cm above it (scripts/drum_picture.py uses the same).
@@ -70,6 +74,16 @@ class TaskView:
     read_count: Callable[[str], int] | None = None
     contrary: tuple[str, ...] = ()
     robot: bool = True
+
+    def check(self, text: str, trained: Sequence[str], encoder) -> InstructionCheck:
+        """A typed instruction checked as the panel checks it: against `trained`, with this
+        task's counts, its reading of them and its contrary goals."""
+        from app.instructions import check_instruction
+
+        return check_instruction(
+            text, trained, encoder,
+            counts=self.counts, read_count=self.read_count, contrary=self.contrary,
+        )  # fmt: skip
 
 
 def _drum_heights(windows: np.ndarray, target: np.ndarray | None) -> np.ndarray:
