@@ -50,7 +50,7 @@ def save_checkpoint(
 
     Files are written under temporary names and renamed, so an interrupted save leaves the
     previous checkpoint intact. `half` stores float16 weights (half the size; loading casts
-    them back to float32).
+    them back to float32). `extra` adds keys to config.json; the ones written here win.
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -75,8 +75,10 @@ def save_checkpoint(
         "weights_dtype": "float16" if half else "float32",
         "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "config": cfg.to_dict(),
-        **(extra or {}),
     }
+    # `extra` adds to what the checkpoint says of itself and never overrides it, so a copy of
+    # another checkpoint's config.json can be passed whole (scripts/halve_checkpoint.py).
+    meta.update({k: v for k, v in (extra or {}).items() if k not in meta and k != "weights_sha256"})
     tmp_weights = directory / (WEIGHTS_FILE + ".tmp")
     save_file(tensors, str(tmp_weights))
     meta["weights_sha256"] = file_sha256(tmp_weights)

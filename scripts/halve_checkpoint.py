@@ -20,20 +20,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-#: What `save_checkpoint` writes itself; everything else in config.json is carried over.
-_WRITTEN = {
-    "format", "method", "task", "window", "execution_horizon", "embedding_model", "normalizer",
-    "dataset_fingerprint", "training_steps", "weights_dtype", "saved_at", "config",
-    "weights_sha256",
-}  # fmt: skip
-
 
 def halve(source: Path, out: Path) -> Path:
     from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_checkpoint
 
     meta = read_checkpoint_config(source)
     policy = load_checkpoint(source)
-    extra = {k: v for k, v in meta.items() if k not in _WRITTEN}
+    extra = dict(meta)  # save_checkpoint writes its own keys (dtype, digest, time) anew
     extra["halved_from"] = {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")}
     if isinstance(extra.get("train_config"), dict):
         extra["train_config"] = {**extra["train_config"], "half_weights": True}
