@@ -36,6 +36,8 @@ def summarize(results: list[EpisodeResult]) -> dict:
         "execution_gap_se": _se(gaps),
         "failures": failures,
         "seeds": [r.seed for r in results],
+        # each trial's outcome, in the order of `seeds` (scripts/paired.py pairs two runs)
+        "successes": [bool(r.success) for r in results],
         # the task's own progress at the end of each trial (hits on the drum, the duck's
         # height above the water in m)
         "final_progress": [r.progress for r in results],
