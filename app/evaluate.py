@@ -217,11 +217,13 @@ def _strike_count(args: argparse.Namespace) -> int | None:
 
 
 def _check_instruction(task: str, text: str) -> None:
-    from app.instructions import check_instruction
+    """Refuse `text` as the demo's panel refuses it (`app.web.tasks.TaskView.check`: the
+    task's trained phrasings, its counts and its contrary goals)."""
+    from app.web.tasks import TASKS
     from policy.language import get_text_encoder
     from scenes import task_config
 
-    verdict = check_instruction(text, task_config(task).instructions, get_text_encoder())
+    verdict = TASKS[task].check(text, task_config(task).instructions, get_text_encoder())
     if not verdict.ok:
         raise CliError(verdict.message)
     print(verdict.message, file=sys.stderr)

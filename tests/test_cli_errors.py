@@ -40,3 +40,14 @@ def test_collect_refuses_to_resume_with_another_seed(tmp_path, capsys):
     assert main([*args, "--episodes", "2", "--seed", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "collected from --seed 5; resume it with --seed 5" in err[0], err
+
+
+def test_eval_refuses_a_contrary_instruction_as_the_demo_does(capsys):
+    # `diffcontrol eval --instruction` goes through the panel's gate (TaskView.check): a
+    # sentence nearer one of the task's contrary goals than to every trained phrasing is
+    # refused before any checkpoint is loaded, not read as the training instruction.
+    argv = ["eval", "--task", "duck", "--method", "diff_control", "--trials", "1",
+            "--instruction", "drown the duck", "--no-progress"]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sounds like" in err[0] and "drown the duck" in err[0], err
