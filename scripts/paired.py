@@ -53,6 +53,8 @@ def load_trials(spec: str) -> dict[int, bool]:
             data = data["results"][method][experiment]
         except (KeyError, TypeError):
             raise PairingError(f"{path}: no results[{method!r}][{experiment!r}]") from None
+    if isinstance(data, dict) and isinstance(data.get("metrics"), dict):
+        data = data["metrics"]  # `diffcontrol eval --json` wraps the metrics
     if not isinstance(data, dict) or "successes" not in data or "seeds" not in data:
         raise PairingError(
             f"{spec}: no per-trial 'successes' and 'seeds' (an evaluation written before "

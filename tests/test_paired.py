@@ -12,7 +12,7 @@ from tests.policy_helpers import load_script
 
 
 def _metrics(outcomes: dict[int, bool]) -> dict:
-    """What `diffcontrol eval --json` prints for these per-seed outcomes."""
+    """The metrics of an evaluation with these per-seed outcomes (`app.rollout.summarize`)."""
     results = [
         EpisodeResult(seed=s, success=ok, duration_s=1.0, failure="" if ok else "timeout",
                       steps=10, instruction="scoop the duck")  # fmt: skip
@@ -33,7 +33,9 @@ def test_paired_counts_and_exact_mcnemar(tmp_path, capsys):
     # A succeeds on seeds 0-5, B on 4-9: both 2 (4, 5), only A 4, only B 4, neither 2 (10, 11)
     a = {s: s <= 5 for s in range(12)}
     b = {s: 4 <= s <= 9 for s in range(12)}
-    (tmp_path / "a.json").write_text("progress line\n" + json.dumps(_metrics(a)) + "\n")
+    # what `diffcontrol eval --json` prints (the metrics wrapped), after a line of its log
+    printed = {"task": "duck", "method": "diff_control", "metrics": _metrics(a)}
+    (tmp_path / "a.json").write_text("progress line\n" + json.dumps(printed) + "\n")
     (tmp_path / "b.json").write_text(json.dumps(_metrics(b)))
     assert paired.main([str(tmp_path / "a.json"), str(tmp_path / "b.json"), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
