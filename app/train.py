@@ -420,6 +420,9 @@ def _source_meta(source, directory: str, policy) -> dict:
             "training_steps": source.checkpoint_meta.get("training_steps")}  # fmt: skip
     if source.config.window != policy.config.window:  # the U-Net's weights carried over
         meta["window"] = source.config.window
+    if isinstance(source.checkpoint_meta.get("init_from"), dict):
+        # the source's own start, so a chain of fine-tunes keeps its first checkpoint's W
+        meta["init_from"] = source.checkpoint_meta["init_from"]
     return meta
 
 

@@ -77,8 +77,12 @@ def test_shipped_checkpoint_loads_and_produces_a_valid_window(path: Path, observ
     window_size, horizon, action_dim = _task_shape(task)
     assert (cfg.execution_horizon, cfg.action_dim) == (horizon, action_dim)
     if cfg.window != window_size:  # only a fine-tune to another W, from one of the task's W
-        meta = json.loads((path / "config.json").read_text())
-        assert meta.get("init_from", {}).get("window") == window_size, (
+        start = json.loads((path / "config.json").read_text()).get("init_from")
+        windows = []  # the recorded chain of starts (a fine-tune of a fine-tune nests them)
+        while isinstance(start, dict):
+            windows.append(start.get("window"))
+            start = start.get("init_from")
+        assert window_size in windows, (
             f"{path} has W = {cfg.window}, the task {window_size}, and records no fine-tune "
             "from a checkpoint of the task's W"
         )

@@ -640,6 +640,13 @@ def test_train_init_from_carries_weights_to_a_longer_window(tmp_path, capsys, mo
     frozen_keys = [k for k in start if not k.startswith("transition.")]
     assert any(not torch.equal(start[k], source_dc[k]) for k in frozen_keys)  # --base's
     assert read_checkpoint_config(tmp_path / "dc24")["init_from"]["transition_only"] is True
+    # A fine-tune of a fine-tune records the chain: dc24's start (W = 16) under its own.
+    again = [*dc24[:-2], "--init-from", str(tmp_path / "dc24"), "--init-transition-only"]
+    assert cli.main([*again, "--out", str(tmp_path / "dc24b")]) == 0
+    chain = read_checkpoint_config(tmp_path / "dc24b")["init_from"]
+    assert chain["checkpoint"] == str(tmp_path / "dc24") and "window" not in chain
+    assert chain["init_from"] == read_checkpoint_config(tmp_path / "dc24")["init_from"]
+    assert chain["init_from"]["window"] == 16
     capsys.readouterr()
     bad = [
         ([*dc24], "--init-transition-only takes its transition model alone"),
