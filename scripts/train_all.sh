@@ -77,6 +77,33 @@ for task in $TASKS; do
       mkdir -p "$early"
       cp "$RUNS/$task/diff_control/base/step_$KEEP/"* "$early/"
     fi
+    if [ "$method" = diff_control ] && [ "$task" = duck ]; then
+      # The duck's Diff-Control ships with 24-step windows on a base that never saw the board
+      # (docs/evaluation.md, "The shipped duck Diff-Control: a base trained on clear frames"):
+      # the same demonstrations without the occluder, a Diffusion Policy trained on them (the
+      # paper's regime) and fine-tuned to W = 24; then a W = 24 transition model trained with
+      # the board on the board-trained W = 24 pair, and stage two again on the clear base.
+      "$DC" collect --task duck --out "$DATA/duck_clear.zarr" --occlusion-fraction 0
+      "$DC" train --task duck --method diffusion_policy --data "$DATA/duck_clear.zarr" \
+        --out "$RUNS/duck/clear_dp" --half
+      "$DC" train --task duck --method diffusion_policy --data "$DATA/duck_clear.zarr" --window 24 \
+        --init-from "$RUNS/duck/clear_dp" --steps 4000 --lr 5e-4 --keep-step 1000 \
+        --out "$RUNS/duck/w24clear_dp"
+      "$DC" train --task duck --method diffusion_policy --data "$DATA/duck.zarr" --window 24 \
+        --init-from "$RUNS/duck/diff_control/base" --steps 4000 --lr 5e-4 --out "$RUNS/duck/w24_dp"
+      "$DC" train --task duck --method diff_control --data "$DATA/duck.zarr" --window 24 \
+        --base "$RUNS/duck/w24_dp" --init-from "$RUNS/duck/diff_control" --init-transition-only \
+        --steps 12000 --lr 1e-3 --half --out "$RUNS/duck/w24_dc"
+      "$DC" train --task duck --method diff_control --data "$DATA/duck.zarr" --window 24 \
+        --base "$RUNS/duck/w24clear_dp" --init-from "$RUNS/duck/w24_dc" --init-transition-only \
+        --steps 8000 --lr 1e-3 --half --out "$RUNS/duck/w24clear_dc"
+      clear="assets/ablations/duck/clear_base_w24/diffusion_policy"
+      rm -rf "$clear"
+      python scripts/halve_checkpoint.py "$RUNS/duck/w24clear_dp" "$clear"
+      python scripts/halve_checkpoint.py "$RUNS/duck/w24clear_dp/step_1000" "$clear/early"
+      ship duck diff_control "$RUNS/duck/w24clear_dc"
+      continue
+    fi
     ship "$task" "$method" "$RUNS/$task/$method"
   done
 done

@@ -64,7 +64,7 @@ def test_fast_windows_equal_the_eager_ones(shipped, cache, backend, method, samp
     for prev_action in (None, prev):
         eager = seeded(policy, obs, n, prev_action, steps=steps, sampler=sampler)
         got = seeded(quick, obs, n, prev_action, steps=steps, sampler=sampler)
-        assert got.shape == eager.shape == (1, n, 16, 7)
+        assert got.shape == eager.shape == (1, n, policy.config.window, 7)
         np.testing.assert_allclose(got.numpy(), eager.numpy(), atol=ATOL, rtol=0)
     # The previous window matters to Diff-Control on the fast path as on the eager one.
     moved = seeded(quick, obs, n, prev + 0.05, steps=steps, sampler=sampler)
