@@ -63,7 +63,7 @@ def load_trials(spec: str) -> dict[int, bool]:
     seeds, successes = data["seeds"], data["successes"]
     if len(seeds) != len(successes):
         raise PairingError(f"{spec}: {len(seeds)} seeds but {len(successes)} successes")
-    return {int(s): bool(ok) for s, ok in zip(seeds, successes)}
+    return {int(s): bool(ok) for s, ok in zip(seeds, successes, strict=True)}
 
 
 def mcnemar_exact(only_a: int, only_b: int) -> float:
@@ -116,7 +116,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(r))
         return 0
-    print(f"A: {args.a}: {r['rate_a']:.0%}   B: {args.b}: {r['rate_b']:.0%}   ({r['trials']} seeds)")
+    print(
+        f"A: {args.a}: {r['rate_a']:.0%}   B: {args.b}: {r['rate_b']:.0%}   ({r['trials']} seeds)"
+    )
     print(
         f"both {r['both']}, only A {r['only_a']}, only B {r['only_b']}, neither {r['neither']}; "
         f"exact McNemar p = {r['mcnemar_p']:.3f}"

@@ -14,8 +14,14 @@ from tests.policy_helpers import load_script
 def _metrics(outcomes: dict[int, bool]) -> dict:
     """The metrics of an evaluation with these per-seed outcomes (`app.rollout.summarize`)."""
     results = [
-        EpisodeResult(seed=s, success=ok, duration_s=1.0, failure="" if ok else "timeout",
-                      steps=10, instruction="scoop the duck")  # fmt: skip
+        EpisodeResult(
+            seed=s,
+            success=ok,
+            duration_s=1.0,
+            failure="" if ok else "timeout",
+            steps=10,
+            instruction="scoop the duck",
+        )  # fmt: skip
         for s, ok in outcomes.items()
     ]
     return summarize(results)
