@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main(sys.argv[1:]))"]
 
 
-def tiny_executor(task: str, method: str, device: str = "cpu"):
+def tiny_executor(task: str, method: str, device: str = "cpu", window: int = 16):
     """An untrained, very small policy of the real classes behind the real executor."""
     import torch
 
@@ -53,7 +53,7 @@ def tiny_executor(task: str, method: str, device: str = "cpu"):
             method=method,
             task=task,
             action_dim=7,
-            window=16,
+            window=window,
             execution_horizon=8,
             state_dim=7,
             image_size=96,
@@ -558,6 +558,49 @@ def test_bid_run_draws_candidates_kept_and_executed_in_their_own_strokes(duck):
     assert "brown: the previous window (Diff-Control's condition; BID kept the" in legend
     assert panel.plot.shown == ("duck", (("bid", n), ("diff_control", 4)))
     click(panel.reset)
+
+
+@pytest.mark.parametrize("running_w, compare_w", [(24, 16), (16, 24)])
+def test_compare_partner_of_another_window_length_still_samples(running_w, compare_w):
+    """The duck's shipped Diff-Control plans 24 steps and its Compare partner, Diffusion
+    Policy, 16: the partner reads the running policy's previous window cut to its own W (or
+    with the last action held over the steps it does not reach), and Compare still draws."""
+    from app.observation import policy_obs
+    from app.web.frame import Plan, frozen
+    from app.web.sampler import OverlayRequest, OverlaySampler, previous_for
+
+    running = tiny_executor("duck", "diff_control", window=running_w)
+    partner = tiny_executor("duck", "diff_control", window=compare_w)  # reads the window
+    rng = np.random.default_rng(2)
+    env_obs = {
+        "image": rng.integers(0, 255, (96, 96, 3), dtype=np.uint8),
+        "ee_pose": np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]),
+    }
+    obs = policy_obs(env_obs, np.zeros(384, dtype=np.float32))
+    prev = running.sample(obs, 1)[0]
+    given = previous_for(prev, 8, partner)
+    assert given.shape == (compare_w, 7)
+    shared = min(running_w, compare_w)
+    np.testing.assert_array_equal(given[:shared], prev[:shared])
+    if compare_w > running_w:  # the last action held over the steps it does not reach
+        np.testing.assert_array_equal(given[running_w:], np.repeat(prev[-1:], 8, axis=0))
+    assert previous_for(prev, 4, partner) is None  # another h: its window starts elsewhere
+    assert previous_for(None, 8, partner) is None
+    plan = Plan(
+        "diff_control", frozen(running.sample(obs, 1, prev)), prev_window=frozen(prev), step=8,
+        complete=False,
+    )  # fmt: skip
+    sampler = OverlaySampler()
+    try:
+        sampler.request(OverlayRequest(1, plan, obs, 2, running, "diff_control", partner))
+        assert sampler.idle(60)
+        error = sampler.take_error()
+        _, done = sampler.take()
+    finally:
+        sampler.stop()
+    assert error is None, error
+    assert done.samples.shape == (3, running_w, 7)
+    assert done.compare_samples.shape == (3, compare_w, 7)
 
 
 def test_bid_as_compare_partner_shows_one_decision(duck):

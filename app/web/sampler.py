@@ -66,6 +66,26 @@ def clamp_denoising(policy, steps: int | None) -> int | None:
     return int(steps) if most is None else max(1, min(int(steps), int(most)))
 
 
+def previous_for(window: np.ndarray | None, h: int, executor) -> np.ndarray | None:
+    """The running policy's previous window (generated h steps ago) as `executor`'s policy
+    reads one.
+
+    Both windows start at the same step (t - h) when the two policies share h, so a policy
+    planning fewer steps reads the first W of them, and one planning more reads them with the
+    last action held over the steps they do not reach (the duck's Diff-Control plans 24 steps,
+    its Compare partner Diffusion Policy 16). A policy with another h reads none: its own
+    previous window would start at another step."""
+    if window is None:
+        return None
+    cfg = executor.config
+    if cfg.execution_horizon != h:
+        return None
+    if len(window) >= cfg.window:
+        return np.array(window[: cfg.window])
+    held = np.repeat(window[-1:], cfg.window - len(window), axis=0)
+    return np.concatenate([window, held], axis=0)
+
+
 class OverlaySampler:
     """One worker thread, newest job first.
 
@@ -142,7 +162,7 @@ class OverlaySampler:
                 compare = executor.sample(
                     req.observation,
                     1 if picks else req.more + 1,  # one decision shows all its candidates
-                    prev_window=prev,
+                    prev_window=previous_for(prev, req.policy.execution_horizon, executor),
                     denoising_steps=clamp_denoising(executor.policy, req.denoising_steps),
                 )
                 if picks and executor.sampler.last_decision is not None:
