@@ -560,23 +560,49 @@ def test_bid_run_draws_candidates_kept_and_executed_in_their_own_strokes(duck):
     click(panel.reset)
 
 
+def _random_duck_obs(seed: int) -> dict:
+    """A policy observation of the duck with a random frame (the tiny policies' input)."""
+    from app.observation import policy_obs
+
+    rng = np.random.default_rng(seed)
+    env_obs = {
+        "image": rng.integers(0, 255, (96, 96, 3), dtype=np.uint8),
+        "ee_pose": np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]),
+    }
+    return policy_obs(env_obs, np.zeros(384, dtype=np.float32))
+
+
+def _overlay_once(running, obs, prev, compare_method: str, compare):
+    """One overlay job (2 more samples and Compare's) for a replan conditioned on `prev`:
+    (the finished plan, the sampler's error or None)."""
+    from app.web.frame import Plan, frozen
+    from app.web.sampler import OverlayRequest, OverlaySampler
+
+    plan = Plan(
+        "diff_control", frozen(running.sample(obs, 1, prev)), prev_window=frozen(prev), step=8,
+        complete=False,
+    )  # fmt: skip
+    sampler = OverlaySampler()
+    try:
+        sampler.request(OverlayRequest(1, plan, obs, 2, running, compare_method, compare))
+        assert sampler.idle(60)
+        error = sampler.take_error()
+        _, done = sampler.take()
+    finally:
+        sampler.stop()
+    return done, error
+
+
 @pytest.mark.parametrize("running_w, compare_w", [(24, 16), (16, 24)])
 def test_compare_partner_of_another_window_length_still_samples(running_w, compare_w):
     """The duck's shipped Diff-Control plans 24 steps and its Compare partner, Diffusion
     Policy, 16: the partner reads the running policy's previous window cut to its own W (or
     with the last action held over the steps it does not reach), and Compare still draws."""
-    from app.observation import policy_obs
-    from app.web.frame import Plan, frozen
-    from app.web.sampler import OverlayRequest, OverlaySampler, previous_for
+    from app.web.sampler import previous_for
 
     running = tiny_executor("duck", "diff_control", window=running_w)
     partner = tiny_executor("duck", "diff_control", window=compare_w)  # reads the window
-    rng = np.random.default_rng(2)
-    env_obs = {
-        "image": rng.integers(0, 255, (96, 96, 3), dtype=np.uint8),
-        "ee_pose": np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]),
-    }
-    obs = policy_obs(env_obs, np.zeros(384, dtype=np.float32))
+    obs = _random_duck_obs(2)
     prev = running.sample(obs, 1)[0]
     given = previous_for(prev, 8, partner)
     assert given.shape == (compare_w, 7)
@@ -586,18 +612,7 @@ def test_compare_partner_of_another_window_length_still_samples(running_w, compa
         np.testing.assert_array_equal(given[running_w:], np.repeat(prev[-1:], 8, axis=0))
     assert previous_for(prev, 4, partner) is None  # another h: its window starts elsewhere
     assert previous_for(None, 8, partner) is None
-    plan = Plan(
-        "diff_control", frozen(running.sample(obs, 1, prev)), prev_window=frozen(prev), step=8,
-        complete=False,
-    )  # fmt: skip
-    sampler = OverlaySampler()
-    try:
-        sampler.request(OverlayRequest(1, plan, obs, 2, running, "diff_control", partner))
-        assert sampler.idle(60)
-        error = sampler.take_error()
-        _, done = sampler.take()
-    finally:
-        sampler.stop()
+    done, error = _overlay_once(running, obs, prev, "diff_control", partner)
     assert error is None, error
     assert done.samples.shape == (3, running_w, 7)
     assert done.compare_samples.shape == (3, compare_w, 7)
@@ -607,33 +622,15 @@ def test_bid_as_compare_partner_shows_one_decision(duck):
     """The sampler asks a picking Compare partner for one decision, from an object of its own
     (the running executor's decision is never overwritten); the overlay draws its three
     strokes and, when it is gone, clears them."""
-    from app.observation import policy_obs
-    from app.web.frame import Plan, frozen
     from app.web.overlays import PlanOverlay
-    from app.web.sampler import OverlayRequest, OverlaySampler
 
     running = tiny_executor("duck", "diff_control")
     bid = tiny_bid("duck")
-    rng = np.random.default_rng(1)
-    env_obs = {
-        "image": rng.integers(0, 255, (96, 96, 3), dtype=np.uint8),
-        "ee_pose": np.array([0.45, 0.0, 0.3, 0.0, 0.0, 0.0, 0.5]),
-    }
-    obs = policy_obs(env_obs, np.zeros(384, dtype=np.float32))
+    obs = _random_duck_obs(1)
     prev = running.sample(obs, 1)[0]
     bid.sample(obs, 1, prev_window=prev)
     decision = bid.sampler.last_decision
-    plan = Plan(
-        "diff_control", frozen(running.sample(obs, 1, prev)), prev_window=frozen(prev), step=8,
-        complete=False,
-    )  # fmt: skip
-    sampler = OverlaySampler()
-    try:
-        sampler.request(OverlayRequest(1, plan, obs, 2, running, "bid", bid))
-        assert sampler.idle(60)
-        _, done = sampler.take()
-    finally:
-        sampler.stop()
+    done, _ = _overlay_once(running, obs, prev, "bid", bid)
     assert bid.sampler.last_decision is decision
     n, k = BID_CANDIDATES, BID_KEPT
     assert done.samples.shape == (3, 16, 7) and done.selection is None
