@@ -98,11 +98,17 @@ def wait_for_step(session, step: int, timeout: float) -> int:
 
 
 def wait_for_end(session, timeout: float):
+    """(the run's last frame, the replans whose Compare windows were drawn), polling the
+    published frames until the run ends."""
     deadline = time.monotonic() + timeout
+    compared: set[int] = set()
     while time.monotonic() < deadline:
         frame = session.frame
+        plan = frame.plan
+        if plan is not None and plan.compare_samples is not None:
+            compared.add(plan.step)
         if frame.status not in ("running", "paused"):
-            return frame
+            return frame, len(compared)
         time.sleep(0.05)
     raise MeasureError(f"A run did not end within {timeout:.0f} s.")
 
@@ -137,7 +143,7 @@ def one_run(
             gate.queued.set()
             future.result(30)
             occluded_at = readback.result(30)
-    frame = wait_for_end(session, RUN_TIMEOUT_S)
+    frame, compared = wait_for_end(session, RUN_TIMEOUT_S)
     if not (frame.status == "success" or frame.status.startswith("failed")):
         raise MeasureError(f"Seed {seed}: the run ended as {frame.status!r}: {frame.message}")
     return {
@@ -151,6 +157,8 @@ def one_run(
         "target_hits": getattr(frame, "target_hits", None),
         "replans": frame.replans,
         "late_windows": frame.late_windows,
+        # replans whose Compare windows reached the page (0 with Compare on: it failed)
+        "compare_drawn": compared,
         "wall_s": round(time.monotonic() - start, 1),
     }
 
@@ -237,7 +245,7 @@ def measure(args) -> dict:
             print(
                 f"seed {row['seed']}: {row['status']} after {row['steps']} steps; {hits}occluded at step "
                 f"{row['occluded_at_step']}, {row['late_windows']} of {row['replans']} windows late, "
-                f"{row['wall_s']} s",
+                f"Compare drawn at {row['compare_drawn']} of them, {row['wall_s']} s",
                 flush=True,
             )
     finally:

@@ -129,6 +129,32 @@ def test_measure_occlusion_demo_refuses_bad_arguments_in_one_line(capsys):
     assert "cannot honour 19" in err[-1]
 
 
+def test_measure_occlusion_demo_counts_the_replans_compare_drew():
+    """A run whose Compare fails is not a run with Compare on: the script counts the replans
+    whose Compare windows reached the published frame (each replan once)."""
+    from types import SimpleNamespace
+
+    m = load("measure_occlusion_demo")
+    drawn = SimpleNamespace(step=8, compare_samples=np.zeros((3, 16, 7)))
+    frames = iter(
+        [
+            SimpleNamespace(status="running", plan=None),
+            SimpleNamespace(status="running", plan=drawn),
+            SimpleNamespace(status="running", plan=drawn),  # the same replan again
+            SimpleNamespace(status="running", plan=SimpleNamespace(step=16, compare_samples=None)),
+            SimpleNamespace(status="success", plan=SimpleNamespace(step=24, compare_samples=1)),
+        ]
+    )
+
+    class Session:
+        @property
+        def frame(self):
+            return next(frames)
+
+    frame, compared = m.wait_for_end(Session(), timeout=10)
+    assert frame.status == "success" and compared == 2
+
+
 def test_window_advance_is_measured_towards_the_duck_over_the_executed_steps():
     w = np.zeros((2, 16, 7))
     w[0, :, 0] = 0.4 + 0.01 * np.arange(16)  # 1 cm per step towards a duck at x = 1
