@@ -43,8 +43,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="share of episodes in which the occluder blocks the camera from a random step "
-        "(5-40) for 10 steps or more while the expert acts on the true state; recorded per "
-        "frame in data/occluded (default: 0.5 duck, 0 drum)",
+        "(5-40) for 10 steps or more; recorded per frame in data/occluded (default: 0.5 "
+        "duck, 0 drum)",
+    )
+    parser.add_argument(
+        "--blocked-view",
+        choices=("true-state", "last-seen"),
+        default="true-state",
+        help="what the duck expert acts on behind the board: the simulator's duck "
+        "(true-state, the default) or where it last saw it (last-seen), as a person whose view "
+        "is blocked; stored in the dataset, a resume must repeat it",
     )
     parser.add_argument(
         "--counts",
@@ -84,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         occlusion_fraction=args.occlusion_fraction,
         counts=counts,
+        blocked_view=args.blocked_view,
     )
     skipped = f", {len(result.skipped_seeds)} failed seeds skipped" if result.skipped_seeds else ""
     print(

@@ -21,8 +21,10 @@ see them.
 
 Occlusion (`occlusion_fraction`): that share of the episodes, drawn per seed, has the
 occluder board in front of the camera from a control step in `OCCLUSION_START` for at least
-`OCCLUSION_MIN_STEPS` steps (often to the end), while the expert goes on acting on the true
-state; the policies can learn to carry on through a blocked view.
+`OCCLUSION_MIN_STEPS` steps (often to the end). Behind the board the expert acts on the true
+state ("true-state") or on what it last saw ("last-seen"; `blocked_view`, stored in the
+attribute "blocked_view", which a resumed collection must repeat; a dataset without it was
+collected "true-state"); the policies can learn to carry on through a blocked view.
 
 Strike counts (drum, `counts`): the i-th episode of the dataset is asked for
 `counts[i % len(counts)]` strikes, so every count gets the same number of demonstrations, and
@@ -242,8 +244,9 @@ def record_episode(
     arrays, last info). `options` may ask the drum for `{"target_hits": N}` strikes.
 
     `occlusion` (start, end): the image observed at steps start..end-1 is rendered with the
-    occluder in front of the camera; the expert acts on the true state all the same. The
-    board is parked again when the episode ends.
+    occluder in front of the camera (`env.occluded` is set while the expert chooses those
+    steps' actions, so a last-seen expert knows it is blind). The board is parked again when
+    the episode ends.
     """
     blocked = (lambda t: occlusion[0] <= t < occlusion[1]) if occlusion else (lambda t: False)
     unwrapped = env.unwrapped
@@ -291,6 +294,21 @@ def _check_first_seed(group: zarr.Group, done: int, seed: int, out: str | Path) 
         )
 
 
+def _check_blocked_view(group: zarr.Group, done: int, blocked_view: str, out: str | Path) -> None:
+    """A resumed collection must use the `blocked_view` it started with (attrs "blocked_view";
+    a dataset from before the attribute was collected "true-state"); a new one records it."""
+    recorded = group.attrs.get("blocked_view")
+    if recorded is None and done:
+        recorded = "true-state"
+    if recorded is None:
+        group.attrs["blocked_view"] = blocked_view
+    elif recorded != blocked_view:
+        raise DatasetError(
+            f"--out {out} was collected with --blocked-view {recorded}; resume it with "
+            f"--blocked-view {recorded} or choose another path."
+        )
+
+
 def _strike_counts(task: str, counts: Sequence[int] | None) -> tuple[int, ...]:
     """The drum's strike counts as a tuple (default: 3 only); () for the duck."""
     if task != "drum":
@@ -331,6 +349,7 @@ def collect(
     on_episode: Callable[[int], None] | None = None,
     occlusion_fraction: float | None = None,
     counts: Sequence[int] | None = None,
+    blocked_view: str = "true-state",
 ) -> CollectResult:
     """Record successful expert demonstrations until the dataset holds `episodes` of them.
 
@@ -339,8 +358,10 @@ def collect(
     `occlusion_fraction`: the share of episodes with the view blocked for a while (see
     `occlusion_interval`; default `DEFAULT_OCCLUSION_FRACTION[task]`).
     `counts` (drum): the strike counts, taken in turn episode by episode (default: 3 only).
+    `blocked_view`: what the duck expert acts on behind the board (`BLOCKED_VIEWS`).
     """
     from scenes import expert, make
+    from scenes.experts import BLOCKED_VIEWS
 
     config = task_config(task)  # rejects unknown tasks before touching the disk
     if episodes < 1:
@@ -351,14 +372,19 @@ def collect(
         raise DatasetError(
             f"--occlusion-fraction must be between 0 and 1, got {occlusion_fraction}."
         )
+    if blocked_view not in BLOCKED_VIEWS:
+        raise DatasetError(
+            f"--blocked-view must be one of {', '.join(BLOCKED_VIEWS)}, got {blocked_view!r}."
+        )
     counts = _strike_counts(task, counts)
     group = open_for_writing(out, task, image_size)
     done = group["meta/episode_ends"].shape[0]
     _check_first_seed(group, done, seed, out)
     next_seed = int(group["meta/seed"][-1]) + 1 if done else seed
     _check_counts(group, counts, done, out)
+    _check_blocked_view(group, done, blocked_view, out)
     env = make(task, image_size=image_size)
-    policy = expert(env)
+    policy = expert(env, blocked_view=blocked_view)
     skipped: list[int] = []
     bar = None
     if progress:

@@ -56,6 +56,10 @@ MAX_PAUSE = 5
 MISS_PROBABILITY = 0.2  # demonstrations whose first slide passes beside the duck
 MISS_OFFSET = (0.09, 0.11)  # how far beside the duck a near miss slides (m), beyond the rim
 MAX_ATTEMPTS = 3
+# What the duck expert does while the occluder blocks the camera (`blocked_view`):
+# "true-state" acts on the simulator's duck as if it still saw it; "last-seen" acts on what
+# the camera showed at its last clear step, as a person whose view is blocked does.
+BLOCKED_VIEWS = ("true-state", "last-seen")
 
 
 class DuckExpert(_Expert):
@@ -74,15 +78,28 @@ class DuckExpert(_Expert):
     The bowl leads along the TCP's +x axis with the handle behind it.
 
     `strategy` forces the side ("left" / "right"; for checks), keeping every other draw.
+    `blocked_view` says what it knows while the occluder blocks the camera (`env.occluded`):
+    "true-state" (the default) goes on reading the simulator's duck; "last-seen" aims where
+    it aimed at its last clear step (the duck's drift since then unknown to it), and after a
+    lift it cannot see whether the duck came up, so it holds, unless that lift ended its
+    drawn near miss, which it made on purpose. docs/scenes.md, "Duck expert".
     """
 
-    def __init__(self, env: gymnasium.Env, strategy: str | None = None) -> None:
+    def __init__(
+        self, env: gymnasium.Env, strategy: str | None = None, blocked_view: str = "true-state"
+    ) -> None:
         if strategy not in (None, *DUCK_STRATEGIES):
             raise SceneError(
                 f"strategy must be one of {', '.join(DUCK_STRATEGIES)} or None, got {strategy!r}."
             )
+        if blocked_view not in BLOCKED_VIEWS:
+            raise SceneError(
+                f"blocked_view must be one of {', '.join(BLOCKED_VIEWS)}, got {blocked_view!r}."
+            )
         super().__init__(env)
         self.forced = strategy
+        self.blocked_view = blocked_view
+        self.seen_duck: np.ndarray | None = None
 
     def _begin(self, rng: np.random.Generator, obs: dict[str, np.ndarray]) -> None:
         env = self.env
@@ -127,11 +144,24 @@ class DuckExpert(_Expert):
         self.u = u
         self.target = obs["ee_pose"][:3].copy()
         self.phase, self.wait, self.after_wait = "approach", 0, ""
+        self.seen_duck = None
+
+    def _blind(self) -> bool:
+        """Whether this expert acts without seeing now (a last-seen expert behind the board)."""
+        return self.blocked_view == "last-seen" and self.env.occluded
+
+    def _duck_aim(self) -> np.ndarray:
+        """Where the expert believes the duck is (xy), with a little look-ahead: the
+        simulator's duck, or behind the board what it believed at its last clear step."""
+        env = self.env
+        if not (self._blind() and self.seen_duck is not None):
+            self.seen_duck = env.duck_pos[:2] + 0.3 * env.duck_velocity()[:2]
+        return self.seen_duck
 
     def _act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
         env = self.env
         tcp = self.target
-        duck = env.duck_pos[:2] + 0.3 * env.duck_velocity()[:2]  # a little look-ahead
+        duck = self._duck_aim()
         behind = np.clip(duck - self.u * self.standoff, self.room[0], self.room[1])
         if self.phase == "wait":  # a hesitation: hold the pose, then go on
             self.wait -= 1
@@ -163,7 +193,8 @@ class DuckExpert(_Expert):
             goal = np.array([*self.lift_xy, self.surface + height])
             self.target = _toward(tcp, goal, self.lift_speed * self.dt)
             if np.linalg.norm(self.target - goal) < 0.005:
-                if env.in_ladle() or self.attempts >= MAX_ATTEMPTS:
+                scooped = not missed if self._blind() else env.in_ladle()
+                if scooped or self.attempts >= MAX_ATTEMPTS:
                     self.phase = "hold"
                 else:  # the duck is still in the water: go round and come again
                     self.attempts += 1
@@ -239,15 +270,23 @@ class DrumExpert(_Expert):
         return np.array([*self.target, *self.rpy, 0.0])
 
 
-def expert(env: gymnasium.Env) -> Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]:
+def expert(
+    env: gymnasium.Env, blocked_view: str = "true-state"
+) -> Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]:
     """The scripted expert of a duck or drum env: a callable (obs, info) -> action (7,).
 
     Its `strategy` attribute names the way the current episode is done ("left"/"right" for
-    the duck, "" for the drum), set on the episode's first action.
+    the duck, "" for the drum), set on the episode's first action. `blocked_view` (duck):
+    what it acts on while the camera is blocked (`BLOCKED_VIEWS`, see `DuckExpert`); the
+    drum expert counts hits from the touch sensor, which the board does not block.
     """
     task = getattr(env.unwrapped, "task", None)
+    if blocked_view not in BLOCKED_VIEWS:
+        raise SceneError(
+            f"blocked_view must be one of {', '.join(BLOCKED_VIEWS)}, got {blocked_view!r}."
+        )
     if task == "duck":
-        return DuckExpert(env)
+        return DuckExpert(env, blocked_view=blocked_view)
     if task == "drum":
         return DrumExpert(env)
     raise SceneError(

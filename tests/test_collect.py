@@ -281,3 +281,20 @@ def test_occlusion_fraction_is_checked_and_explained(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["collect", "--help"])
     assert "data/occluded" in capsys.readouterr().out
+
+
+def test_the_blocked_view_is_recorded_and_a_resume_must_repeat_it(tmp_path, capsys):
+    out = tmp_path / "duck.zarr"
+    collect("duck", 1, out, seed=2, image_size=SIZE, progress=False, occlusion_fraction=1.0,
+            blocked_view="last-seen")  # fmt: skip
+    assert open_dataset(out).attrs["blocked_view"] == "last-seen"
+    with pytest.raises(DatasetError, match="collected with --blocked-view last-seen"):
+        collect("duck", 2, out, seed=2, image_size=SIZE, progress=False)
+    assert open_dataset(out)["meta/episode_ends"].shape == (1,)  # nothing lost
+    # A dataset from before the attribute was collected true-state.
+    del zarr.open_group(str(out), mode="r+").attrs["blocked_view"]
+    with pytest.raises(DatasetError, match="collected with --blocked-view true-state"):
+        collect("duck", 2, out, seed=2, image_size=SIZE, progress=False, blocked_view="last-seen")
+    with pytest.raises(SystemExit):
+        main(["collect", "--task", "duck", "--blocked-view", "x-ray", "--out", str(out)])
+    assert "invalid choice: 'x-ray'" in capsys.readouterr().err

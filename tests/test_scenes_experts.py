@@ -177,6 +177,58 @@ def test_duck_expert_never_pauses_under_water_and_misses_beside_the_duck(duck):
     assert missed_beside >= 1  # seeds 0-11 hold at least one drawn miss
 
 
+def _blocked_run(env, blocked_view, seed, move_at=None, block_at=20):
+    """Actions of one duck episode, the view blocked from `block_at` on; the duck moved 10 cm
+    (towards the tank's centre) at `move_at`. Returns (actions, info, seen aims)."""
+    policy = scenes.expert(env, blocked_view=blocked_view)
+    unwrapped = env.unwrapped
+    obs, info = env.reset(seed=seed)
+    actions, aims = [], []
+    try:
+        for step in range(10**6):
+            unwrapped.set_occluded(step >= block_at)
+            if step == move_at:
+                duck = unwrapped.duck_pos
+                unwrapped.move_duck(duck + np.r_[0.1 * -np.sign(duck[:2]) / np.sqrt(2), 0.0])
+            actions.append(policy(obs, info))
+            aims.append(np.array(policy.seen_duck))
+            obs, _, terminated, truncated, info = env.step(actions[-1])
+            if terminated or truncated:
+                break
+    finally:
+        unwrapped.set_occluded(False)
+    return np.array(actions), info, np.array(aims)
+
+
+def test_a_last_seen_expert_acts_behind_the_board_on_what_it_saw_last(duck):
+    """Behind the board the last-seen expert does not know where the duck went: moving the
+    duck there changes nothing it does, while the true-state expert follows the duck."""
+    seed = 10002
+    seen, info, aims = _blocked_run(duck, "last-seen", seed)
+    moved, _, _ = _blocked_run(duck, "last-seen", seed, move_at=25)
+    assert info["success"]  # blind from step 20 it still scoops on this seed
+    # The episode ends at success, so the moved run (whose scoop now misses) lasts longer.
+    np.testing.assert_array_equal(seen, moved[: len(seen)])
+    np.testing.assert_array_equal(aims[20:], np.repeat(aims[19:20], len(aims) - 20, axis=0))
+    true, _, _ = _blocked_run(duck, "true-state", seed)
+    true_moved, _, _ = _blocked_run(duck, "true-state", seed, move_at=25)
+    np.testing.assert_array_equal(seen[:20], true[:20])  # the same until the board came
+    steps = min(len(true), len(true_moved))
+    assert np.abs(true_moved[26:steps, :2] - true[26:steps, :2]).max() > 0.03
+    steps = min(len(true), len(seen))
+    assert np.abs(seen[20:steps, :2] - true[20:steps, :2]).max() > 0.0  # the duck drifted
+
+
+def test_with_a_clear_view_both_kinds_of_expert_do_the_same(duck):
+    clear = [_blocked_run(duck, view, 4, block_at=10**6)[0] for view in ("true-state", "last-seen")]
+    np.testing.assert_array_equal(clear[0], clear[1])
+
+
+def test_an_unknown_blocked_view_is_refused(duck):
+    with pytest.raises(scenes.SceneError, match="blocked_view must be one of"):
+        scenes.expert(duck, blocked_view="x-ray")
+
+
 def test_duck_expert_refuses_an_unknown_strategy(duck):
     with pytest.raises(scenes.SceneError, match="strategy must be one of"):
         DuckExpert(duck, "middle")
