@@ -1,27 +1,45 @@
 """Success rate and episode length of the scripted experts over many seeds.
 
-    python scripts/expert_success.py [--seeds 100] [--task duck drum] [--quiet-time S]
-                                     [--counts 1,2,3,4,5]
+    python scripts/expert_success.py [--seeds 100] [--first-seed 0] [--task duck drum]
+                                     [--quiet-time S] [--counts 1,2,3,4,5]
+                                     [--occlude-from STEP] [--blocked-view last-seen]
 
 Prints one line per task (per strike count for the drum); the camera is off (it does not
-change the physics).
+change the physics). `--occlude-from STEP` blocks the view from that control step to the end,
+as `diffcontrol eval --occlude` does from step 20; with `--blocked-view last-seen` the duck
+expert then acts on what it last saw (docs/scenes.md), otherwise on the true state.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from functools import partial
 
 import numpy as np
 
 from app.catalogue import task
-from app.episode import Episode, ExpertDriver
+from app.episode import Episode, ExpertDriver, Occlude
+from scenes import expert
 from scenes.drum_instructions import check_count
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=100)
+    parser.add_argument("--seeds", type=int, default=100, help="how many seeds (default 100)")
+    parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
+    parser.add_argument(
+        "--occlude-from",
+        type=int,
+        default=None,
+        help="block the camera from this control step to the end (the evaluation's: 20)",
+    )
+    parser.add_argument(
+        "--blocked-view",
+        choices=("true-state", "last-seen"),
+        default="true-state",
+        help="what the duck expert acts on behind the board (default true-state)",
+    )
     parser.add_argument("--task", nargs="+", default=["duck", "drum"])
     parser.add_argument(
         "--quiet-time",
@@ -38,17 +56,22 @@ def main() -> None:
         counts = [check_count(int(c)) for c in args.counts.split(",")]
     except ValueError as exc:  # CountError is one
         parser.error(f"--counts {args.counts!r}: {exc}")
+    if args.seeds < 1 or args.first_seed < 0:
+        parser.error("--seeds must be at least 1 and --first-seed at least 0.")
+    if args.occlude_from is not None and args.occlude_from < 0:
+        parser.error(f"--occlude-from must be a control step (0 or more), got {args.occlude_from}.")
     runs = [(t, n) for t in args.task for n in (counts if t == "drum" else [None])]
     for task_name, count in runs:
         options = {} if count is None else {"target_hits": count}
         env = task(task_name).make_env(camera=False, **options)
         if args.quiet_time is not None and task_name == "drum":
             env.unwrapped.counter.quiet_time = args.quiet_time
-        driver = ExpertDriver()
+        driver = ExpertDriver(partial(expert, blocked_view=args.blocked_view))
+        schedule = [] if args.occlude_from is None else [Occlude(start=args.occlude_from)]
         lengths, failed = [], []
         start = time.perf_counter()
-        for seed in range(args.seeds):
-            episode = Episode(env, driver, seed)
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
+            episode = Episode(env, driver, seed, perturbations=schedule)
             result = episode.run()
             lengths.append(result.steps)
             hits = episode.info.get("hits")
@@ -58,6 +81,8 @@ def main() -> None:
                 failed.append(f"{seed} ({result.failure or 'no success'})")
         wall = time.perf_counter() - start
         name = task_name if count is None else f"{task_name} N={count}"
+        if args.occlude_from is not None:
+            name += f", blocked from step {args.occlude_from} ({args.blocked_view})"
         print(
             f"{name}: {args.seeds - len(failed)}/{args.seeds} seeds succeed; episode length "
             f"{np.mean(lengths):.1f} +- {np.std(lengths):.1f} steps (min {min(lengths)}, "

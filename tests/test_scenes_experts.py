@@ -240,3 +240,28 @@ def test_expert_refuses_other_envs():
 
     with pytest.raises(scenes.SceneError):
         scenes.expert(NotATask())
+
+
+def _load_script(name):
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_expert_success_blocks_the_view_and_refuses_a_negative_step(monkeypatch, capsys):
+    script = _load_script("expert_success")
+    argv = ["expert_success.py", "--task", "duck", "--seeds", "2", "--first-seed", "10001"]
+    for view in ("true-state", "last-seen"):
+        monkeypatch.setattr("sys.argv", [*argv, "--occlude-from", "20", "--blocked-view", view])
+        script.main()
+    out = capsys.readouterr().out.splitlines()
+    # Seed 10001 is one the last-seen expert misses blind (it scoops 10002).
+    assert out[0].startswith("duck, blocked from step 20 (true-state): 2/2 seeds succeed")
+    assert out[1].startswith("duck, blocked from step 20 (last-seen): 1/2 seeds succeed")
+    assert "failed seeds: 10001" in out[1]
+    monkeypatch.setattr("sys.argv", [*argv, "--occlude-from", "-2"])
+    with pytest.raises(SystemExit):
+        script.main()
+    assert "--occlude-from must be a control step" in capsys.readouterr().err
