@@ -6,6 +6,7 @@
     python scripts/duck_diagnose.py rollout --method diff_control --seeds 10000 --trace 1 --spread 16
     python scripts/duck_diagnose.py samples --method diff_control --seeds 0-9 --n 16 --at-step 16
     python scripts/duck_diagnose.py follow --method diffusion_policy --seeds 10000-10004
+    python scripts/duck_diagnose.py handover --method diff_control --seeds 10500-10529 --occlude
     python scripts/duck_diagnose.py fit --method diffusion_policy --data data/duck_v3.zarr --episodes 0-19
     python scripts/duck_diagnose.py data data/duck_v3.zarr data/duck.zarr
 
@@ -29,7 +30,12 @@ its protocol: blocked from control step 20) and prints one line per episode and 
 `samples` draws N windows from one observation (at the reset, or after the expert's first K
 steps with Diff-Control conditioned on the expert's own window) and counts their sides;
 `follow` moves the duck 8 cm at the reset and measures how much the first window follows
-(same noise); `fit` compares sampled windows with the recorded ones on a dataset's own
+(same noise); `handover` lets the last-seen expert (docs/scenes.md) drive the first
+`--at-step` K steps (20: the step the evaluation blocks the camera) and the policy the rest,
+Diff-Control conditioned on the expert's window [K - h, K - h + W), the convention it is
+trained with: can the policy finish a scoop from a demonstrator's state and plan, with the
+camera blocked or not? It also prints the last-seen expert's own success on those seeds.
+`fit` compares sampled windows with the recorded ones on a dataset's own
 observations; `expert` runs the shipped expert (camera off) and prints its success and sunk-phase
 ambiguity; `data` prints a dataset's pauses, sides, sinks, blocked frames and how
 ambiguous its sunk phase is (`wet_ambiguity`). `rollout --spread N` also draws N windows at
@@ -412,6 +418,88 @@ def samples(method, seeds, n=16, at_step=0, checkpoint=None, denoising_steps=Non
     finally:
         env.close()
     return rows
+
+
+class _Handover:
+    """An episode driver: the recorded expert actions for steps 0..K-1, then the policy
+    (its executor's previous window set to the expert's window [K - h, K - h + W) at step K)."""
+
+    name = "handover"
+    reads_image = True
+    reads_language = True
+
+    def __init__(self, policy_driver, executor, at_step: int) -> None:
+        self.policy, self.executor, self.at_step = policy_driver, executor, at_step
+        self.actions: np.ndarray | None = None
+
+    def reset(self, env, seed: int) -> None:
+        self.policy.reset(env, seed)
+
+    def plan(self, env_obs, info, lang, step):
+        from app.episode import Plan
+
+        if step < self.at_step:
+            return Plan(actions=self.actions[step][None], step=step)
+        ex = self.executor
+        if step == self.at_step and getattr(ex.policy, "uses_history", False):
+            W, h = ex.config.window, ex.config.execution_horizon
+            idx = np.clip(np.arange(step - h, step - h + W), 0, len(self.actions) - 1)
+            ex.prev_window = self.actions[idx].astype(np.float32)
+        return self.policy.plan(env_obs, info, lang, step)
+
+
+def handover(method, seeds, at_step=20, occlude=False, checkpoint=None, denoising_steps=None):
+    """Per seed: whether the last-seen expert, blind from the evaluation's occlusion step,
+    scoops; and whether the policy, taking over from that expert's episode at `at_step`,
+    scoops (camera blocked from that step too if `occlude`)."""
+    from functools import partial
+
+    import scenes
+    from app.catalogue import EvalProtocol, task
+    from app.episode import Episode, ExpertDriver, Occlude
+
+    driver, executor = _driver(method, checkpoint, denoising_steps)
+    if executor is None:
+        raise DiagnoseError("handover needs a policy to hand the episode over to.")
+    h = executor.config.execution_horizon
+    if at_step < h:
+        raise DiagnoseError(f"--at-step should be at least h = {h}.")
+    blind_from = EvalProtocol().occlude_from_step
+    expert = ExpertDriver(partial(scenes.expert, blocked_view="last-seen"))
+    schedule = [Occlude(start=blind_from)]
+    env = task("duck").make_env()
+    rows = []
+    try:
+        for seed in seeds:
+            actions: list[np.ndarray] = []
+
+            def observe(event, actions=actions):
+                if event.action is not None:
+                    actions.append(np.asarray(event.action, dtype=np.float64))
+
+            ran = Episode(env, expert, seed, perturbations=schedule, observer=observe).run()
+            if len(actions) <= at_step:
+                raise DiagnoseError(f"Seed {seed}: the expert finished before step {at_step}.")
+            taker = _Handover(driver, executor, at_step)
+            taker.actions = np.stack(actions)
+            took = Episode(env, taker, seed, perturbations=schedule if occlude else []).run()
+            rows.append(
+                {"seed": seed, "expert_blind": bool(ran.success), "policy": bool(took.success)}
+            )
+    finally:
+        env.close()
+    return rows
+
+
+def _fmt_handover(method: str, rows: list[dict], at_step: int, occlude: bool) -> str:
+    n = len(rows)
+    exp = sum(r["expert_blind"] for r in rows)
+    pol = sum(r["policy"] for r in rows)
+    view = "blocked from step 20" if occlude else "camera clear"
+    return (
+        f"{method} taking over at step {at_step} ({view}): {pol}/{n} scoop; the last-seen "
+        f"expert blind from step 20 on the same seeds: {exp}/{n}"
+    )
 
 
 def fit(method, data, episodes, n=4, every=8, checkpoint=None, denoising_steps=None) -> dict:
@@ -911,6 +999,14 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--checkpoint", default=None)
     w.add_argument("--denoising-steps", type=int, default=None)
     w.add_argument("--json", action="store_true")
+    o = sub.add_parser("handover", help="the policy finishes a scoop the expert began")
+    o.add_argument("--method", required=True, choices=METHODS[1:])
+    o.add_argument("--seeds", default="10500-10529")
+    o.add_argument("--at-step", type=int, default=20, help="the step the policy takes over")
+    o.add_argument("--occlude", action="store_true", help="the camera blocked from step 20")
+    o.add_argument("--checkpoint", default=None)
+    o.add_argument("--denoising-steps", type=int, default=None)
+    o.add_argument("--json", action="store_true")
     v = sub.add_parser("expert", help="the shipped expert's success and sunk-phase ambiguity")
     v.add_argument("--seeds", default="0-99")
     v.add_argument("--json", action="store_true")
@@ -985,6 +1081,28 @@ def main(argv: list[str] | None = None) -> int:
                 args.method, parse_seeds(args.seeds), args.n, args.checkpoint, args.denoising_steps
             )
             print(result)
+        elif args.command == "handover":
+            from policy.fast import set_inference_threads
+
+            set_inference_threads()
+            rows = handover(
+                args.method,
+                parse_seeds(args.seeds),
+                args.at_step,
+                args.occlude,
+                args.checkpoint,
+                args.denoising_steps,
+            )
+            for row in rows:
+                print(f"seed {row['seed']:5d} expert blind {'Y' if row['expert_blind'] else '.'} "
+                      f"policy {'Y' if row['policy'] else '.'}")  # fmt: skip
+            print(_fmt_handover(args.method, rows, args.at_step, args.occlude))
+            result = {
+                "method": args.method,
+                "at_step": args.at_step,
+                "occlude": args.occlude,
+                "rows": rows,
+            }
         elif args.command == "expert":
             result = expert_check(parse_seeds(args.seeds))
             print(

@@ -168,3 +168,50 @@ def test_expert_check_measures_the_shipped_expert():
     row = dd.expert_check([0, 1])
     assert row["episodes"] == 2 and row["success"] == 2
     assert row["sunk_frames"] > 0 and row["length_max"] >= row["length_mean"]
+
+
+def test_handover_replays_the_expert_then_conditions_the_policy_on_its_window():
+    from types import SimpleNamespace
+
+    W, h, K = 6, 2, 4
+    actions = np.arange(10 * 7, dtype=float).reshape(10, 7)
+    planned = []
+
+    class Driver:
+        def reset(self, env, seed):
+            pass
+
+        def plan(self, env_obs, info, lang, step):
+            prev = executor.prev_window
+            planned.append((step, None if prev is None else prev.copy()))
+            return "the policy's plan"
+
+    executor = SimpleNamespace(
+        config=SimpleNamespace(window=W, execution_horizon=h),
+        policy=SimpleNamespace(uses_history=True),
+        prev_window=None,
+    )
+    taker = dd._Handover(Driver(), executor, K)
+    taker.actions = actions
+    for step in range(K):
+        plan = taker.plan({}, {}, None, step)
+        np.testing.assert_array_equal(plan.actions, actions[step][None])
+    assert executor.prev_window is None and not planned
+    assert taker.plan({}, {}, None, K) == "the policy's plan"
+    # The window the expert "planned" h steps before the handover: [K - h, K - h + W).
+    step, prev = planned[0]
+    assert step == K
+    np.testing.assert_array_equal(prev, actions[K - h : K - h + W])
+    # A stateless policy gets no window.
+    executor.prev_window, executor.policy.uses_history = None, False
+    taker.plan({}, {}, None, K)
+    assert executor.prev_window is None
+
+
+def test_handover_refuses_the_expert_and_an_early_step_in_one_line(capsys):
+    with pytest.raises(SystemExit):
+        dd.main(["handover", "--method", "expert"])
+    assert "invalid choice: 'expert'" in capsys.readouterr().err
+    assert dd.main(["handover", "--method", "diff_control", "--at-step", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --at-step should be at least h = 8."]
