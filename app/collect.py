@@ -55,6 +55,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "is blocked; stored in the dataset, a resume must repeat it",
     )
     parser.add_argument(
+        "--approach-noise",
+        type=float,
+        default=0.0,
+        help="duck: DART-style noise on the executed command while the expert approaches, as "
+        "a scale of 2 cm in x/y and 0.2 rad in yaw (0: off, the default; at most 3); the "
+        "dataset records the expert's clean command; stored, a resume must repeat it",
+    )
+    parser.add_argument(
         "--counts",
         help="drum: strike counts, comma-separated (e.g. 1,2,3,4,5), taken in turn episode by "
         "episode, each episode's instruction drawn from its count's paraphrases; recorded in "
@@ -93,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
         occlusion_fraction=args.occlusion_fraction,
         counts=counts,
         blocked_view=args.blocked_view,
+        approach_noise=args.approach_noise,
     )
     skipped = f", {len(result.skipped_seeds)} failed seeds skipped" if result.skipped_seeds else ""
     print(

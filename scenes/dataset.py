@@ -222,6 +222,35 @@ def append_episode(group: zarr.Group, episode: dict[str, Any]) -> None:
     ends[count:] = np.array([start + steps], dtype=np.int64)
 
 
+MAX_APPROACH_NOISE = 3.0
+
+
+@dataclass(frozen=True)
+class ApproachNoise:
+    """Noise injected into the duck expert's executed commands while it approaches (DART,
+    Laskey et al. 2017): the arm is pushed off the expert's path and the dataset records the
+    expert's clean command there, so a policy sees states off the path with the command that
+    brings it back. A correlated offset (an AR(1) process per episode, drawn from its seed) in
+    x, y (`xy_m` standard deviation) and yaw (`yaw_rad`), `correlation` per control step,
+    times `scale`; it grows only in the expert's `phases` (above the water) and is halved at
+    every step after them. docs/scenes.md, "Approach noise"."""
+
+    scale: float = 1.0
+    xy_m: float = 0.02
+    yaw_rad: float = 0.2
+    correlation: float = 0.9
+    phases: tuple[str, ...] = ("approach", "wait", "descend")
+
+    def generator(self, seed: int) -> np.random.Generator:
+        return np.random.default_rng([seed, 11])  # 11: not the env's, not the occluder's
+
+    def step(self, offset: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The next offset (x, y, yaw) from this one."""
+        sigma = self.scale * np.array([self.xy_m, self.xy_m, self.yaw_rad])
+        rho = self.correlation
+        return rho * offset + np.sqrt(1.0 - rho**2) * sigma * rng.standard_normal(3)
+
+
 def occlusion_interval(seed: int, fraction: float, max_steps: int) -> tuple[int, int] | None:
     """The control steps [start, end) during which episode `seed` has its view blocked, or
     None; drawn from the seed alone, so the same seed is occluded the same way whatever the
@@ -239,6 +268,7 @@ def record_episode(
     seed: int,
     occlusion: tuple[int, int] | None = None,
     options: dict[str, Any] | None = None,
+    noise: ApproachNoise | None = None,
 ) -> tuple[dict[str, Any], dict]:
     """Run one expert episode from `env.reset(seed=seed, options=options)`; returns (episode
     arrays, last info). `options` may ask the drum for `{"target_hits": N}` strikes.
@@ -247,16 +277,30 @@ def record_episode(
     occluder in front of the camera (`env.occluded` is set while the expert chooses those
     steps' actions, so a last-seen expert knows it is blind). The board is parked again when
     the episode ends.
+
+    `noise` (duck): `ApproachNoise` added to the command executed while the expert is in one
+    of its phases (halved at each step after them); `action` records the expert's own
+    command, and the executed one is not stored.
     """
     blocked = (lambda t: occlusion[0] <= t < occlusion[1]) if occlusion else (lambda t: False)
     unwrapped = env.unwrapped
     unwrapped.set_occluded(blocked(0))  # the occluder survives reset: the frame of step 0
     frames: dict[str, list] = {k: [] for k in FRAME_KEYS}
+    offset = np.zeros(3)
+    noise_rng = noise.generator(seed) if noise is not None else None
     try:
         obs, info = env.reset(seed=seed, options=options)
         step = 0
         while True:
             action = policy(obs, info)
+            executed = action
+            if noise is not None:
+                if getattr(policy, "phase", None) in noise.phases:
+                    offset = noise.step(offset, noise_rng)
+                else:  # back onto the path over a few steps, not in one jump under water
+                    offset = 0.5 * offset
+                executed = action.copy()
+                executed[[0, 1, 5]] += offset
             frames["image"].append(obs["image"])
             frames["occluded"].append(unwrapped.occluded)
             frames["ee_pose"].append(obs["ee_pose"])
@@ -264,7 +308,7 @@ def record_episode(
             frames["action"].append(action)
             step += 1
             unwrapped.set_occluded(blocked(step))  # the step renders the next frame
-            obs, _, terminated, truncated, info = env.step(action)
+            obs, _, terminated, truncated, info = env.step(executed)
             if terminated or truncated:
                 break
     finally:
@@ -294,18 +338,20 @@ def _check_first_seed(group: zarr.Group, done: int, seed: int, out: str | Path) 
         )
 
 
-def _check_blocked_view(group: zarr.Group, done: int, blocked_view: str, out: str | Path) -> None:
-    """A resumed collection must use the `blocked_view` it started with (attrs "blocked_view";
-    a dataset from before the attribute was collected "true-state"); a new one records it."""
-    recorded = group.attrs.get("blocked_view")
+def _check_recorded(
+    group: zarr.Group, done: int, key: str, value: Any, legacy: Any, flag: str, out: str | Path
+) -> None:
+    """A resumed collection must repeat the `value` it recorded under attrs[key] (a dataset
+    with episodes but without the key was collected with `legacy`); a new one records it."""
+    recorded = group.attrs.get(key)
     if recorded is None and done:
-        recorded = "true-state"
+        recorded = legacy
     if recorded is None:
-        group.attrs["blocked_view"] = blocked_view
-    elif recorded != blocked_view:
+        group.attrs[key] = value
+    elif recorded != value:
         raise DatasetError(
-            f"--out {out} was collected with --blocked-view {recorded}; resume it with "
-            f"--blocked-view {recorded} or choose another path."
+            f"--out {out} was collected with {flag} {recorded}; resume it with "
+            f"{flag} {recorded} or choose another path."
         )
 
 
@@ -350,6 +396,7 @@ def collect(
     occlusion_fraction: float | None = None,
     counts: Sequence[int] | None = None,
     blocked_view: str = "true-state",
+    approach_noise: float = 0.0,
 ) -> CollectResult:
     """Record successful expert demonstrations until the dataset holds `episodes` of them.
 
@@ -359,6 +406,7 @@ def collect(
     `occlusion_interval`; default `DEFAULT_OCCLUSION_FRACTION[task]`).
     `counts` (drum): the strike counts, taken in turn episode by episode (default: 3 only).
     `blocked_view`: what the duck expert acts on behind the board (`BLOCKED_VIEWS`).
+    `approach_noise`: the scale of `ApproachNoise` on the duck's executed commands (0: none).
     """
     from scenes import expert, make
     from scenes.experts import BLOCKED_VIEWS
@@ -376,13 +424,22 @@ def collect(
         raise DatasetError(
             f"--blocked-view must be one of {', '.join(BLOCKED_VIEWS)}, got {blocked_view!r}."
         )
+    approach_noise = float(approach_noise)
+    if not (np.isfinite(approach_noise) and 0.0 <= approach_noise <= MAX_APPROACH_NOISE):
+        raise DatasetError(
+            f"--approach-noise must be between 0 and {MAX_APPROACH_NOISE:g}, got {approach_noise}."
+        )
+    if approach_noise and task != "duck":
+        raise DatasetError("--approach-noise applies to the duck expert only.")
+    noise = ApproachNoise(scale=approach_noise) if approach_noise else None
     counts = _strike_counts(task, counts)
     group = open_for_writing(out, task, image_size)
     done = group["meta/episode_ends"].shape[0]
     _check_first_seed(group, done, seed, out)
     next_seed = int(group["meta/seed"][-1]) + 1 if done else seed
     _check_counts(group, counts, done, out)
-    _check_blocked_view(group, done, blocked_view, out)
+    _check_recorded(group, done, "blocked_view", blocked_view, "true-state", "--blocked-view", out)
+    _check_recorded(group, done, "approach_noise", approach_noise, 0.0, "--approach-noise", out)
     env = make(task, image_size=image_size)
     policy = expert(env, blocked_view=blocked_view)
     skipped: list[int] = []
@@ -397,7 +454,7 @@ def collect(
         while done < episodes:
             occlusion = occlusion_interval(next_seed, occlusion_fraction, config.max_episode_steps)
             options = {COUNT_KEY: counts[done % len(counts)]} if counts else None
-            episode, info = record_episode(env, policy, next_seed, occlusion, options)
+            episode, info = record_episode(env, policy, next_seed, occlusion, options, noise)
             if info["success"]:
                 append_episode(group, episode)
                 done += 1

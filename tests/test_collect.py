@@ -298,3 +298,41 @@ def test_the_blocked_view_is_recorded_and_a_resume_must_repeat_it(tmp_path, caps
     with pytest.raises(SystemExit):
         main(["collect", "--task", "duck", "--blocked-view", "x-ray", "--out", str(out)])
     assert "invalid choice: 'x-ray'" in capsys.readouterr().err
+
+
+def test_approach_noise_pushes_the_arm_off_the_path_and_records_the_clean_command():
+    import scenes
+    from scenes.dataset import ApproachNoise
+
+    env = scenes.make("duck", image_size=SIZE)
+    try:
+        clean, _ = record_episode(env, scenes.expert(env), 3)
+        noisy, info = record_episode(env, scenes.expert(env), 3, noise=ApproachNoise())
+        again, _ = record_episode(env, scenes.expert(env), 3, noise=ApproachNoise())
+    finally:
+        env.close()
+    assert info["success"]
+    np.testing.assert_array_equal(noisy["action"], again["action"])  # drawn from the seed
+    steps = min(len(clean["ee_pose"]), len(noisy["ee_pose"]))
+    # The arm went where the noise pushed it: centimetres off the clean episode's path ...
+    off = np.linalg.norm(noisy["ee_pose"][:steps, :2] - clean["ee_pose"][:steps, :2], axis=1)
+    assert off.max() > 0.02
+    # ... while the recorded commands are the expert's own: no step faster than its fastest
+    # approach (25 cm/s at 10 Hz), where the executed ones jump by the noise.
+    jumps = np.linalg.norm(np.diff(noisy["action"][:, :3], axis=0), axis=1)
+    assert jumps.max() <= 0.025 + 1e-6
+    assert np.abs(noisy["ee_pose"][:, :2] - noisy["action"][:, :2]).max() > 0.03
+
+
+def test_approach_noise_is_recorded_checked_and_refused_where_it_does_not_apply(tmp_path):
+    out = tmp_path / "duck.zarr"
+    collect("duck", 1, out, seed=2, image_size=SIZE, progress=False, occlusion_fraction=0.0,
+            approach_noise=1.0)  # fmt: skip
+    assert open_dataset(out).attrs["approach_noise"] == 1.0
+    with pytest.raises(DatasetError, match="collected with --approach-noise 1.0"):
+        collect("duck", 2, out, seed=2, image_size=SIZE, progress=False, occlusion_fraction=0.0)
+    with pytest.raises(DatasetError, match="between 0 and 3"):
+        collect("duck", 1, tmp_path / "x.zarr", image_size=SIZE, approach_noise=float("nan"))
+    with pytest.raises(DatasetError, match="duck expert only"):
+        collect("drum", 1, tmp_path / "y.zarr", image_size=SIZE, approach_noise=0.5)
+    assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "y.zarr").exists()
