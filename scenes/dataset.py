@@ -26,6 +26,10 @@ state ("true-state") or on what it last saw ("last-seen"; `blocked_view`, stored
 attribute "blocked_view", which a resumed collection must repeat; a dataset without it was
 collected "true-state"); the policies can learn to carry on through a blocked view.
 
+Approach noise (duck, `approach_noise`, `ApproachNoise`): DART-style noise on the executed
+command while the expert is above the water, the clean command recorded; stored in the
+attribute "approach_noise" (none if absent), which a resumed collection must repeat.
+
 Strike counts (drum, `counts`): the i-th episode of the dataset is asked for
 `counts[i % len(counts)]` strikes, so every count gets the same number of demonstrations, and
 its instruction is drawn from that count's training paraphrases. The counts are stored in the
