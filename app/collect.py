@@ -18,6 +18,7 @@ from app.cli import seed_type
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from app.catalogue import task_names
+    from scenes.experts import BLOCKED_VIEWS
 
     parser.add_argument(
         "--task", required=True, choices=task_names(simulated=True), help="which task"
@@ -48,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--blocked-view",
-        choices=("true-state", "last-seen"),
+        choices=BLOCKED_VIEWS,
         default="true-state",
         help="what the duck expert acts on behind the board: the simulator's duck "
         "(true-state, the default) or where it last saw it (last-seen), as a person whose view "

@@ -22,6 +22,7 @@ from app.catalogue import task
 from app.episode import Episode, ExpertDriver, Occlude
 from scenes import expert
 from scenes.drum_instructions import check_count
+from scenes.experts import BLOCKED_VIEWS
 
 
 def main() -> None:
@@ -36,7 +37,7 @@ def main() -> None:
     )
     parser.add_argument(
         "--blocked-view",
-        choices=("true-state", "last-seen"),
+        choices=BLOCKED_VIEWS,
         default="true-state",
         help="what the duck expert acts on behind the board (default true-state)",
     )

@@ -13,10 +13,10 @@ import scenes
 from scenes.experts import MAX_PAUSE, MISS_OFFSET, DuckExpert
 
 
-def load_average_check():
-    """scripts/duck_average_check.py as a module (scripts/ is not a package)."""
-    path = Path(__file__).resolve().parents[1] / "scripts" / "duck_average_check.py"
-    spec = importlib.util.spec_from_file_location("duck_average_check", path)
+def load_script(name):
+    """scripts/NAME.py as a module (scripts/ is not a package)."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -117,7 +117,7 @@ def test_duck_strategy_is_drawn_per_demonstration_not_from_the_scene(duck):
 def test_the_mean_of_two_duck_strategies_is_not_a_scoop(duck, seed):
     """Replaying the average of the left and right action sequences fails, while each
     strategy's own actions, replayed the same way, scoop the duck."""
-    row = load_average_check().average_of_strategies(duck, seed)
+    row = load_script("duck_average_check").average_of_strategies(duck, seed)
     assert row["left"] and row["right"] and row["left_replayed"]
     assert row["left_realised"] == "left" and row["right_realised"] == "right"
     assert not row["average"]
@@ -242,16 +242,8 @@ def test_expert_refuses_other_envs():
         scenes.expert(NotATask())
 
 
-def _load_script(name):
-    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_expert_success_blocks_the_view_and_refuses_a_negative_step(monkeypatch, capsys):
-    script = _load_script("expert_success")
+    script = load_script("expert_success")
     argv = ["expert_success.py", "--task", "duck", "--seeds", "2", "--first-seed", "10001"]
     for view in ("true-state", "last-seen"):
         monkeypatch.setattr("sys.argv", [*argv, "--occlude-from", "20", "--blocked-view", view])
