@@ -1108,6 +1108,9 @@ def main(argv: list[str] | None = None) -> int:
                 "at_step": args.at_step,
                 "occlude": args.occlude,
                 "rows": rows,
+                # the policy's per-seed results, as scripts/paired.py reads an evaluation
+                "seeds": [r["seed"] for r in rows],
+                "successes": [r["policy"] for r in rows],
             }
         elif args.command == "expert":
             result = expert_check(parse_seeds(args.seeds))

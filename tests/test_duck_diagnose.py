@@ -4,6 +4,7 @@ one-line errors of it and scripts/measure_occlusion_demo.py (no policy is run he
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 from pathlib import Path
 
@@ -215,3 +216,13 @@ def test_handover_refuses_the_expert_and_an_early_step_in_one_line(capsys):
     assert dd.main(["handover", "--method", "diff_control", "--at-step", "3"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["error: --at-step should be at least h = 8."]
+
+
+def test_handover_json_is_read_by_paired_as_an_evaluation(capsys, tmp_path):
+    """One real handover (the shipped Diffusion Policy, one seed): its --json output pairs."""
+    assert dd.main(["handover", "--method", "diffusion_policy", "--seeds", "10502", "--json"]) == 0
+    out = tmp_path / "handover.json"
+    out.write_text(capsys.readouterr().out)
+    rows = json.loads(out.read_text().strip().splitlines()[-1])["rows"]
+    trials = load("paired").load_trials(str(out))
+    assert trials == {10502: rows[0]["policy"]}
