@@ -64,6 +64,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "dataset records the expert's clean command; stored, a resume must repeat it",
     )
     parser.add_argument(
+        "--takeover-from",
+        metavar="CHECKPOINT",
+        help="duck: DAgger-style data. This trained policy drives the first K steps of each "
+        "new episode, then the scripted expert takes over from its last command and finishes; "
+        "data/driven marks the policy's steps, which are not training targets. Resume a copy "
+        "of an expert dataset with it to aggregate (docs/scenes.md, 'Takeover')",
+    )
+    parser.add_argument(
+        "--takeover-steps",
+        type=_step_range,
+        default=None,
+        metavar="A-B",
+        help="with --takeover-from: K is drawn per seed uniformly in A..B (default 8-24)",
+    )
+    parser.add_argument(
         "--counts",
         help="drum: strike counts, comma-separated (e.g. 1,2,3,4,5), taken in turn episode by "
         "episode, each episode's instruction drawn from its count's paraphrases; recorded in "
@@ -91,6 +106,13 @@ def run(args: argparse.Namespace) -> int:
     if fraction is not None and not 0.0 <= fraction <= 1.0:
         raise CliError(f"--occlusion-fraction must be between 0 and 1, got {fraction}.")
     counts = _counts(args.task, args.counts)
+    if args.takeover_steps is not None and not args.takeover_from:
+        raise CliError("--takeover-steps goes with --takeover-from CHECKPOINT.")
+    if args.takeover_from and args.task != "duck":
+        raise CliError("--takeover-from applies to the duck, not the drum.")
+    if args.takeover_from and args.approach_noise:
+        raise CliError("--takeover-from and --approach-noise do not go together.")
+    takeover = _takeover(args) if args.takeover_from else None  # a bad checkpoint writes nothing
     _check_writable(Path(args.out))
     result = collect(
         args.task,
@@ -103,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
         counts=counts,
         blocked_view=args.blocked_view,
         approach_noise=args.approach_noise,
+        takeover=takeover,
     )
     skipped = f", {len(result.skipped_seeds)} failed seeds skipped" if result.skipped_seeds else ""
     print(
@@ -110,6 +133,60 @@ def run(args: argparse.Namespace) -> int:
         f"({result.new_episodes} new{skipped})"
     )
     return 0
+
+
+class PolicyLead:
+    """A trained policy as the driver of a takeover episode's first steps
+    (`scenes.dataset.Takeover.drive`): a window every h steps from its
+    `policy.runner.WindowExecutor`, Diff-Control conditioned on its own previous window, as
+    in an evaluation rollout with the camera as the collection renders it."""
+
+    def __init__(self, executor, encoder) -> None:
+        self.executor, self.encoder = executor, encoder
+        self.queue: list = []
+        self.lang = None
+
+    def __call__(self, env, obs: dict, info: dict, step: int):
+        from app.observation import policy_obs
+
+        if step == 0:
+            unwrapped = env.unwrapped
+            self.executor.reset(seed=int(unwrapped.episode_seed))
+            self.lang = self.encoder.encode_one(unwrapped.instruction)
+            self.queue = []
+        if not self.queue:
+            self.queue = list(self.executor.act(policy_obs(obs, self.lang)))
+        return self.queue.pop(0)
+
+
+def _takeover(args: argparse.Namespace):
+    """The `Takeover` of --takeover-from / --takeover-steps (one line for a bad checkpoint)."""
+    from app.checkpoints import load_executor
+    from app.cli import CliError
+    from policy.checkpoint import read_checkpoint_config
+    from policy.errors import CheckpointError
+    from policy.language import get_text_encoder
+    from scenes.dataset import TAKEOVER_STEPS, Takeover
+
+    try:
+        method = read_checkpoint_config(args.takeover_from)["method"]
+        executor = load_executor(args.task, method, checkpoint=args.takeover_from, fast=True)
+    except CheckpointError as exc:
+        raise CliError(f"--takeover-from: {exc}") from None
+    lead = PolicyLead(executor, get_text_encoder())
+    steps = args.takeover_steps or TAKEOVER_STEPS
+    return Takeover(drive=lead, steps=steps, name=f"{method} {args.takeover_from}")
+
+
+def _step_range(text: str) -> tuple[int, int]:
+    """argparse type of --takeover-steps: "8-24" -> (8, 24)."""
+    try:
+        lo, hi = (int(x) for x in text.split("-"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected A-B (e.g. 8-24), got {text!r}") from None
+    if not 1 <= lo <= hi:
+        raise argparse.ArgumentTypeError(f"expected 1 <= A <= B, got {text!r}")
+    return lo, hi
 
 
 def _counts(task: str, text: str | None) -> tuple[int, ...] | None:

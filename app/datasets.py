@@ -94,7 +94,7 @@ def robot_dataset(
     from scenes import task_config
 
     keys = ("image", "ee_pose", "target_pos")
-    buf = load_replay_buffer(data, keys=keys + (("occluded",) if _has_occluded(data) else ()))
+    buf = load_replay_buffer(data, keys=keys + _flags(data))
     if episode_range is not None:
         buf = select_episodes(buf, *episode_range, name=f"The dataset at {data}")
     stored_task = buf["attrs"].get("task")
@@ -131,6 +131,7 @@ def robot_dataset(
         target_pos=buf["target_pos"],
         ee_pos=np.asarray(buf["ee_pose"])[:, :3],
         occluded=buf.get("occluded"),
+        driven=buf.get("driven"),
         augment=_occlusion_augment(preset(task, method).occlusion_swap, buf),
     )
     if resample_phrasings:
@@ -160,10 +161,15 @@ def _resample_phrasings(dataset, task: str, instructions: list[str], encoder) ->
     )
 
 
-def _has_occluded(data: str) -> bool:
+def _flags(data: str) -> tuple[str, ...]:
+    """The per-step flags the dataset has (`occluded`, `driven`; older datasets lack them)."""
     import zarr
 
-    return "data/occluded" in zarr.open_group(str(data), mode="r")
+    try:
+        group = zarr.open_group(str(data), mode="r")
+    except Exception:  # noqa: BLE001 - load_replay_buffer says what is wrong with the path
+        return ()
+    return tuple(k for k in ("occluded", "driven") if f"data/{k}" in group)
 
 
 def _occlusion_augment(prob: float, buf: dict):

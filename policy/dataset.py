@@ -36,6 +36,9 @@ class WindowDataset:
         target_pos, ee_pos: (N, 3) auxiliary labels (ModAttn), or None.
         occluded: (N,) bool, True where the recorded frame shows the camera occluder; batches
             then carry it as ``occluded`` (B,).
+        driven: (N,) bool, True where another driver, not the expert, commanded the step
+            (takeover data, scenes/dataset.py): no training window starts there, though a
+            later window's previous window may hold those actions, as in a rollout.
         augment: called on every batch before it is returned (e.g.
             `policy.augment.OcclusionAugment`); None for none.
         full_windows_only: use only steps whose window and previous window both lie inside
@@ -56,6 +59,7 @@ class WindowDataset:
         full_windows_only: bool = False,
         occluded: np.ndarray | None = None,
         augment=None,
+        driven: np.ndarray | None = None,
     ) -> None:
         action = np.asarray(action, dtype=np.float32)
         ends = np.asarray(episode_ends, dtype=np.int64)
@@ -81,6 +85,7 @@ class WindowDataset:
             ("target_pos", target_pos),
             ("ee_pos", ee_pos),
             ("occluded", occluded),
+            ("driven", driven),
         ):
             if arr is not None and len(arr) != n:
                 raise DatasetError(f"`{name}` has {len(arr)} rows but `action` has {n}.")
@@ -128,6 +133,12 @@ class WindowDataset:
                 raise DatasetError(
                     f"No step has a complete window (W={window}) and previous window (h={execution_horizon}); "
                     "the episodes are too short."
+                )
+        if driven is not None:
+            steps = steps[~np.asarray(driven).astype(bool).reshape(-1)[steps]]
+            if len(steps) == 0:
+                raise DatasetError(
+                    "Every step is marked `driven`: there is no expert window to train on."
                 )
         self.indices = torch.from_numpy(steps)
         self.fingerprint = _fingerprint(action, ends)
@@ -311,7 +322,7 @@ def _fingerprint(action: np.ndarray, ends: np.ndarray) -> str:
 REQUIRED_KEYS = ("data/action", "meta/episode_ends")
 # Arrays whose chunks may legitimately be absent: zarr stores no chunk that holds only the
 # fill value (0), as a chunk of `occluded` flags of an unoccluded stretch does.
-MAY_BE_ALL_FILL = ("occluded",)
+MAY_BE_ALL_FILL = ("occluded", "driven")
 # Arrays a real demonstration always changes (a task's target may stay put, e.g. the drum).
 MUST_VARY = ("action", "ee_pose", "image")
 

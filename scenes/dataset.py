@@ -5,6 +5,8 @@
     data/ee_pose      (N, 7) float32       the end-effector pose observed at that step
     data/target_pos   (N, 3) float32       duck centre / drum-head centre
     data/occluded     (N,) uint8           1 where the occluder board blocked the image
+    data/driven       (N,) uint8           1 where another driver, not the expert, commanded
+                                           the step (takeover data; not a training target)
     meta/episode_ends (E,) int64           row index one past each episode's last step
     meta/instruction  (E,) str             the episode's instruction
     meta/seed         (E,) int64           the env seed that reproduces the episode
@@ -16,8 +18,8 @@ Rows are concatenated over episodes. An episode is written data first, then its
 instruction and seed, and `meta/episode_ends` last: a collection interrupted at any moment
 leaves whole episodes behind, and resuming truncates whatever lies beyond the last recorded
 episode end. A dataset written before `data/occluded` and `meta/strategy` existed gains them
-on resume (zeros and "": nothing was occluded then); readers that do not ask for them never
-see them.
+on resume (zeros and "": nothing was occluded then), and one from before `data/driven` gains
+zeros (the expert commanded every step); readers that do not ask for them never see them.
 
 Occlusion (`occlusion_fraction`): that share of the episodes, drawn per seed, has the
 occluder board in front of the camera from a control step in `OCCLUSION_START` for at least
@@ -29,6 +31,14 @@ collected "true-state"); the policies can learn to carry on through a blocked vi
 Approach noise (duck, `approach_noise`, `ApproachNoise`): DART-style noise on the executed
 command while the expert is above the water, the clean command recorded; stored in the
 attribute "approach_noise" (none if absent), which a resumed collection must repeat.
+
+Takeover (duck, `Takeover`): DAgger-style data (Ross et al. 2011). A trained policy, which
+the caller supplies as a plain callable (app/collect.py; scenes never imports torch), drives
+the first K steps of each new episode (K drawn per seed), then the expert takes over from the
+policy's last command and finishes; `data/driven` marks the policy's steps. The windows that
+start there are not training targets, but they are what a later window's previous window
+holds, as in a rollout. Such episodes may be appended to an expert dataset (a copy resumed
+with the option): the aggregate of DAgger.
 
 Strike counts (drum, `counts`): the i-th episode of the dataset is asked for
 `counts[i % len(counts)]` strikes, so every count gets the same number of demonstrations, and
@@ -54,7 +64,7 @@ from scenes.errors import DatasetError
 
 FORMAT = "diffcontrol-replay-v1"
 DATA_KEYS = {"action": 7, "ee_pose": 7, "target_pos": 3}
-FRAME_KEYS = ("image", *DATA_KEYS, "occluded")  # every per-step array under data/
+FRAME_KEYS = ("image", *DATA_KEYS, "occluded", "driven")  # every per-step array under data/
 META_KEYS = ("instruction", "seed", "strategy")  # per-episode arrays, before episode_ends
 # The share of episodes recorded with the occluder for a while, when collect is not told.
 DEFAULT_OCCLUSION_FRACTION = {"duck": 0.5, "drum": 0.0}
@@ -152,6 +162,7 @@ def open_for_writing(path: str | Path, task: str, image_size: int) -> zarr.Group
     for key, dim in DATA_KEYS.items():
         group.create_array(f"data/{key}", shape=(0, dim), dtype="float32", chunks=(4096, dim))
     group.create_array("data/occluded", shape=(0,), dtype="uint8", chunks=(4096,))
+    group.create_array("data/driven", shape=(0,), dtype="uint8", chunks=(4096,))
     group.create_array("meta/instruction", shape=(0,), dtype=str, chunks=(1024,))
     group.create_array("meta/seed", shape=(0,), dtype="int64", chunks=(1024,))
     group.create_array("meta/strategy", shape=(0,), dtype=str, chunks=(1024,))
@@ -162,11 +173,13 @@ def open_for_writing(path: str | Path, task: str, image_size: int) -> zarr.Group
 
 
 def _add_missing_keys(group: zarr.Group, rows: int, count: int) -> None:
-    """Give a dataset from before `data/occluded` / `meta/strategy` those arrays."""
-    if "data/occluded" not in group:
-        arr = group.create_array("data/occluded", shape=(rows,), dtype="uint8", chunks=(4096,))
-        if rows:
-            arr[:] = np.zeros(rows, np.uint8)
+    """Give a dataset from before `data/occluded` / `data/driven` / `meta/strategy` those
+    arrays."""
+    for key in ("occluded", "driven"):
+        if f"data/{key}" not in group:
+            arr = group.create_array(f"data/{key}", shape=(rows,), dtype="uint8", chunks=(4096,))
+            if rows:
+                arr[:] = np.zeros(rows, np.uint8)
     if "meta/strategy" not in group:
         arr = group.create_array("meta/strategy", shape=(count,), dtype=str, chunks=(1024,))
         if count:
@@ -198,16 +211,17 @@ def _truncate_to_whole_episodes(group: zarr.Group) -> None:
 
 def append_episode(group: zarr.Group, episode: dict[str, Any]) -> None:
     """Append one episode: `image` (T, H, W, 3), `action`/`ee_pose` (T, 7), `target_pos`
-    (T, 3), optionally `occluded` (T,) (default: none) and `strategy` (str, default ""),
+    (T, 3), optionally `occluded` and `driven` (T,) (default: none) and `strategy` (str,
+    default ""),
     `instruction` (str), `seed` (int), and for a drum dataset `target_hits` (int, default 3).
     `meta/episode_ends` is written last."""
     ends = group["meta/episode_ends"]
     start = int(ends[-1]) if ends.shape[0] else 0
     steps = len(episode["action"])
-    occluded = episode.get("occluded", np.zeros(steps, np.uint8))
+    flags = {k: episode.get(k, np.zeros(steps, np.uint8)) for k in ("occluded", "driven")}
     for key in FRAME_KEYS:
         arr = group[f"data/{key}"]
-        values = np.asarray(occluded if key == "occluded" else episode[key])
+        values = np.asarray(flags[key] if key in flags else episode[key])
         arr.resize((start + steps, *arr.shape[1:]))
         arr[start:] = values.astype(arr.dtype)
     count = ends.shape[0]
@@ -255,6 +269,37 @@ class ApproachNoise:
         return rho * offset + np.sqrt(1.0 - rho**2) * sigma * rng.standard_normal(3)
 
 
+TAKEOVER_STEPS = (8, 24)  # default range of K, the steps the policy drives before the expert
+
+
+@dataclass(frozen=True)
+class Takeover:
+    """Another driver commands the first K control steps of each episode, then the expert
+    takes over from its last command (`DuckExpert.take_over`) and finishes.
+
+    Attributes:
+        drive: `(env, obs, info, step) -> action (7,)`; step 0 begins a new episode (a
+            policy resets its state there; `env.unwrapped` has the episode's `instruction`
+            and `episode_seed`).
+        steps: (lo, hi), K is drawn per seed uniformly in lo..hi (inclusive).
+        name: what drives (stored in the dataset's attrs, "takeover").
+    """
+
+    drive: Callable[[Any, dict, dict, int], np.ndarray]
+    steps: tuple[int, int] = TAKEOVER_STEPS
+    name: str = "policy"
+
+    def __post_init__(self) -> None:
+        lo, hi = self.steps
+        if not 1 <= lo <= hi:
+            raise DatasetError(f"takeover steps should be 1 <= lo <= hi, got {lo}-{hi}.")
+
+    def steps_for(self, seed: int) -> int:
+        """K for episode `seed`, from the seed alone."""
+        rng = np.random.default_rng([seed, 12])  # 12: not the env's, occluder's or noise's
+        return int(rng.integers(self.steps[0], self.steps[1] + 1))
+
+
 def occlusion_interval(seed: int, fraction: float, max_steps: int) -> tuple[int, int] | None:
     """The control steps [start, end) during which episode `seed` has its view blocked, or
     None; drawn from the seed alone, so the same seed is occluded the same way whatever the
@@ -273,6 +318,7 @@ def record_episode(
     occlusion: tuple[int, int] | None = None,
     options: dict[str, Any] | None = None,
     noise: ApproachNoise | None = None,
+    takeover: Takeover | None = None,
 ) -> tuple[dict[str, Any], dict]:
     """Run one expert episode from `env.reset(seed=seed, options=options)`; returns (episode
     arrays, last info). `options` may ask the drum for `{"target_hits": N}` strikes.
@@ -285,6 +331,10 @@ def record_episode(
     `noise` (duck): `ApproachNoise` added to the command executed while the expert is in one
     of its phases (halved at each step after them); `action` records the expert's own
     command, and the executed one is not stored.
+
+    `takeover`: its driver commands steps 0..K-1 (marked in `driven`), the expert (which
+    must have `take_over`) the rest from the driver's last command. An action that is not a
+    finite (7,) pose stops the episode with `DatasetError`.
     """
     blocked = (lambda t: occlusion[0] <= t < occlusion[1]) if occlusion else (lambda t: False)
     unwrapped = env.unwrapped
@@ -292,11 +342,24 @@ def record_episode(
     frames: dict[str, list] = {k: [] for k in FRAME_KEYS}
     offset = np.zeros(3)
     noise_rng = noise.generator(seed) if noise is not None else None
+    lead_steps = takeover.steps_for(seed) if takeover is not None else 0
     try:
         obs, info = env.reset(seed=seed, options=options)
         step = 0
         while True:
-            action = policy(obs, info)
+            if step < lead_steps:
+                action = np.asarray(takeover.drive(env, obs, info, step), dtype=np.float64)
+                if action.shape != (7,) or not np.all(np.isfinite(action)):
+                    raise DatasetError(
+                        f"Seed {seed}, step {step}: the takeover driver {takeover.name!r} "
+                        f"returned an action of shape {action.shape} that is not a finite (7,) "
+                        "pose."
+                    )
+            else:
+                if step == lead_steps and lead_steps:
+                    policy.take_over(obs, frames["action"][-1])
+                action = policy(obs, info)
+            frames["driven"].append(step < lead_steps)
             executed = action
             if noise is not None:
                 if getattr(policy, "phase", None) in noise.phases:
@@ -319,6 +382,7 @@ def record_episode(
         unwrapped.set_occluded(False)
     episode = {k: np.stack(v) for k, v in frames.items()}
     episode["occluded"] = episode["occluded"].astype(np.uint8)
+    episode["driven"] = episode["driven"].astype(np.uint8)
     episode["instruction"] = unwrapped.instruction
     episode["seed"] = seed
     episode["strategy"] = policy.strategy
@@ -401,6 +465,7 @@ def collect(
     counts: Sequence[int] | None = None,
     blocked_view: str = "true-state",
     approach_noise: float = 0.0,
+    takeover: Takeover | None = None,
 ) -> CollectResult:
     """Record successful expert demonstrations until the dataset holds `episodes` of them.
 
@@ -411,6 +476,9 @@ def collect(
     `counts` (drum): the strike counts, taken in turn episode by episode (default: 3 only).
     `blocked_view`: what the duck expert acts on behind the board (`BLOCKED_VIEWS`).
     `approach_noise`: the scale of `ApproachNoise` on the duck's executed commands (0: none).
+    `takeover` (duck): a driver commands each new episode's first steps (`Takeover`); a
+    dataset may mix such episodes with pure ones, and attrs "takeover" lists from which
+    episode on which driver drove.
     """
     from scenes import expert, make
     from scenes.experts import BLOCKED_VIEWS
@@ -436,6 +504,10 @@ def collect(
     if approach_noise and task != "duck":
         raise DatasetError("--approach-noise applies to the duck expert only.")
     noise = ApproachNoise(scale=approach_noise) if approach_noise else None
+    if takeover is not None and task != "duck":
+        raise DatasetError("--takeover-from applies to the duck expert only.")
+    if takeover is not None and noise is not None:
+        raise DatasetError("--takeover-from and --approach-noise do not go together.")
     counts = _strike_counts(task, counts)
     group = open_for_writing(out, task, image_size)
     done = group["meta/episode_ends"].shape[0]
@@ -444,6 +516,12 @@ def collect(
     _check_counts(group, counts, done, out)
     _check_recorded(group, done, "blocked_view", blocked_view, "true-state", "--blocked-view", out)
     _check_recorded(group, done, "approach_noise", approach_noise, 0.0, "--approach-noise", out)
+    if takeover is not None and done < episodes:
+        history = list(group.attrs.get("takeover", []))
+        history.append(
+            {"first_episode": done, "driver": takeover.name, "steps": list(takeover.steps)}
+        )
+        group.attrs["takeover"] = history
     env = make(task, image_size=image_size)
     policy = expert(env, blocked_view=blocked_view)
     skipped: list[int] = []
@@ -458,7 +536,9 @@ def collect(
         while done < episodes:
             occlusion = occlusion_interval(next_seed, occlusion_fraction, config.max_episode_steps)
             options = {COUNT_KEY: counts[done % len(counts)]} if counts else None
-            episode, info = record_episode(env, policy, next_seed, occlusion, options, noise)
+            episode, info = record_episode(
+                env, policy, next_seed, occlusion, options, noise, takeover
+            )
             if info["success"]:
                 append_episode(group, episode)
                 done += 1

@@ -124,15 +124,17 @@ class DuckExpert(_Expert):
         miss_offset = rng.uniform(MISS_OFFSET[0], MISS_OFFSET[1])
         self.lateral = miss_side * miss_offset if missed else 0.0
         self.surface = env.surface_z
-        self.attempts = 1
-        self.lift_xy: np.ndarray | None = None
         # The bowl must fit between the duck and the tank wall: the room it needs.
         margin = LADLE_RADIUS + 0.025
         self.room = np.array([env.tank_bounds[0, :2] + margin, env.tank_bounds[1, :2] - margin])
-        # The scoop direction is fixed once, from where the duck is at the start: the drawn
-        # side, or the nearest direction whose start point behind the duck leaves the bowl
-        # room (a duck near a wall may be scooped from the other side).
-        duck = env.duck_pos[:2]
+        self.turn_size = abs(side_angle)
+        self._plan_scoop(side_angle, obs["ee_pose"][:3])
+
+    def _plan_scoop(self, side_angle: float, start: np.ndarray) -> None:
+        """Fix the scoop direction from where the duck is now, the bowl's path starting at
+        `start`: the drawn side, or the nearest direction whose start point behind the duck
+        leaves the bowl room (a duck near a wall may be scooped from the other side)."""
+        duck = self.env.duck_pos[:2]
         base_angle = np.arctan2(duck[1], duck[0])
         for turn in sorted(np.arange(-1.8, 1.81, 0.05), key=lambda t: abs(t - side_angle)):
             u = np.array([np.cos(base_angle + turn), np.sin(base_angle + turn)])
@@ -142,9 +144,31 @@ class DuckExpert(_Expert):
         self.strategy = "right" if turn > 0 else "left"
         self.yaw = base_angle + turn
         self.u = u
-        self.target = obs["ee_pose"][:3].copy()
+        self.target = np.asarray(start, dtype=np.float64).copy()
+        self.attempts = 1
+        self.lift_xy: np.ndarray | None = None
         self.phase, self.wait, self.after_wait = "approach", 0, ""
         self.seen_duck = None
+
+    def take_over(self, obs: dict[str, np.ndarray], command: np.ndarray) -> None:
+        """Take over an episode that another driver began (DAgger-style data,
+        `scenes.dataset.Takeover`): plan the scoop afresh from `command`, the pose it last
+        commanded, on the side its bowl leads towards (the sign of its commanded yaw against
+        the line robot -> duck) with this demonstration's own turn, and start again from
+        the approach. Every other draw (speeds, depth, pauses, the near miss) stays the
+        episode's. Call it before the expert's first action of the takeover step."""
+        command = np.asarray(command, dtype=np.float64)
+        if command.shape != (7,) or not np.all(np.isfinite(command)):
+            raise SceneError(
+                f"take_over needs the last command, a finite (7,) pose; got shape {command.shape}."
+            )
+        if self.env.episode_id != self._episode:
+            self._episode = self.env.episode_id
+            self._begin(np.random.default_rng(self.env.episode_seed), obs)
+        duck = self.env.duck_pos[:2]
+        relative = np.angle(np.exp(1j * (command[5] - np.arctan2(duck[1], duck[0]))))
+        side = 1.0 if relative > 0 else -1.0
+        self._plan_scoop(side * self.turn_size, command[:3])
 
     def _blind(self) -> bool:
         """Whether this expert acts without seeing now (a last-seen expert behind the board)."""

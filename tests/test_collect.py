@@ -336,3 +336,86 @@ def test_approach_noise_is_recorded_checked_and_refused_where_it_does_not_apply(
     with pytest.raises(DatasetError, match="duck expert only"):
         collect("drum", 1, tmp_path / "y.zarr", image_size=SIZE, approach_noise=0.5)
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "y.zarr").exists()
+
+
+def _lead_to(side: float, steps: list):
+    """A takeover driver that slides the bowl 6 cm towards the duck with its yaw turned
+    `side` rad from the line robot -> duck, a pose the expert would not take itself."""
+
+    def drive(env, obs, info, step):
+        steps.append(step)
+        duck = env.unwrapped.duck_pos
+        start = obs["ee_pose"][:3]
+        toward = (duck[:2] - start[:2]) / np.linalg.norm(duck[:2] - start[:2])
+        yaw = np.arctan2(duck[1], duck[0]) + side
+        return np.array([*(start[:2] + 0.006 * toward), start[2], 0.0, 0.0, yaw, 0.0])
+
+    return drive
+
+
+@pytest.mark.parametrize("side, strategy", [(1.1, "right"), (-1.1, "left")])
+def test_takeover_marks_the_driven_steps_and_the_expert_finishes_from_the_last_command(
+    side, strategy
+):
+    import scenes
+    from scenes.dataset import Takeover
+
+    env = scenes.make("duck", image_size=SIZE)
+    called: list = []
+    takeover = Takeover(drive=_lead_to(side, called), steps=(6, 12), name="test")
+    k = takeover.steps_for(3)
+    try:
+        episode, info = record_episode(env, scenes.expert(env), 3, takeover=takeover)
+    finally:
+        env.close()
+    assert 6 <= k <= 12 and called == list(range(k))
+    assert info["success"]
+    assert episode["driven"].tolist() == [1] * k + [0] * (len(episode["action"]) - k)
+    # The expert went on from where the driver left the bowl, on the side its yaw led to.
+    assert np.linalg.norm(episode["action"][k, :3] - episode["action"][k - 1, :3]) <= 0.025 + 1e-6
+    assert episode["strategy"] == strategy
+
+
+def test_takeover_is_recorded_mixes_with_expert_episodes_and_refuses_bad_actions(tmp_path):
+    from scenes.dataset import Takeover
+
+    out = tmp_path / "duck.zarr"
+    takeover = Takeover(drive=_lead_to(1.1, []), steps=(5, 5), name="test")
+    collect("duck", 1, out, seed=3, image_size=SIZE, progress=False, occlusion_fraction=0.0)
+    collect("duck", 2, out, seed=3, image_size=SIZE, progress=False, occlusion_fraction=0.0,
+            takeover=takeover)  # fmt: skip
+    group = open_dataset(out)
+    ends = group["meta/episode_ends"][:]
+    driven = group["data/driven"][:]
+    assert not driven[: ends[0]].any() and driven[ends[0] : ends[0] + 5].all()
+    assert not driven[ends[0] + 5 :].any()
+    assert group.attrs["takeover"] == [{"first_episode": 1, "driver": "test", "steps": [5, 5]}]
+
+    def nan_driver(env, obs, info, step):
+        return np.full(7, np.nan)
+
+    bad = Takeover(drive=nan_driver, steps=(2, 4), name="nan")
+    with pytest.raises(DatasetError, match="not a finite \\(7,\\) pose"):
+        collect("duck", 3, out, seed=3, image_size=SIZE, progress=False, takeover=bad)
+    assert open_dataset(out)["meta/episode_ends"].shape == (2,)  # nothing lost
+    with pytest.raises(DatasetError, match="duck expert only"):
+        collect("drum", 1, tmp_path / "d.zarr", image_size=SIZE, takeover=takeover)
+    with pytest.raises(DatasetError, match="do not go together"):
+        collect("duck", 1, tmp_path / "e.zarr", image_size=SIZE, takeover=takeover,
+                approach_noise=1.0)  # fmt: skip
+    with pytest.raises(DatasetError, match="1 <= lo <= hi"):
+        Takeover(drive=nan_driver, steps=(4, 2))
+
+
+def test_takeover_flags_are_explained_and_a_bad_checkpoint_is_one_line(tmp_path, capsys):
+    out = tmp_path / "x.zarr"
+    base = ["collect", "--task", "duck", "--out", str(out)]
+    assert main([*base, "--takeover-steps", "8-24"]) == 2
+    assert "--takeover-steps goes with --takeover-from" in capsys.readouterr().err
+    assert main([*base, "--takeover-from", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "error: --takeover-from: No checkpoint at" in err[0], err
+    assert not out.exists()
+    with pytest.raises(SystemExit):
+        main([*base, "--takeover-from", "x", "--takeover-steps", "9-3"])
+    assert "expected 1 <= A <= B" in capsys.readouterr().err

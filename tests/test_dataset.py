@@ -213,3 +213,20 @@ def test_an_episode_range_outside_the_dataset_is_refused(first, last, match):
     buf = {"episode_ends": np.array([3, 7, 12, 14]), "action": np.zeros((14, 1))}
     with pytest.raises(DatasetError, match=match):
         select_episodes(buf, first, last)
+
+
+def test_driven_steps_start_no_window_but_fill_the_previous_windows_after_them():
+    """Takeover data: where another driver commanded (steps 0-3 of episode 1), no training
+    window starts; the first expert window's previous window still holds what it did."""
+    action = np.concatenate([np.arange(10), 100 + np.arange(6)])[:, None].astype(np.float32)
+    driven = np.zeros(16, bool)
+    driven[:4] = True
+    ds = WindowDataset(action, np.array([10, 16]), window=4, execution_horizon=2, driven=driven)
+    assert ds.indices.tolist() == [4, 5, 6, 7, 8, 9, *range(10, 16)]
+    first = ds.batch(torch.tensor([0]))
+    assert first["action"][0, :, 0].tolist() == [4, 5, 6, 7]
+    assert first["prev_action"][0, :, 0].tolist() == [2, 3, 4, 5]
+    with pytest.raises(DatasetError, match="Every step is marked `driven`"):
+        WindowDataset(action, np.array([10, 16]), 4, 2, driven=np.ones(16, bool))
+    with pytest.raises(DatasetError, match="`driven` has 3 rows"):
+        WindowDataset(action, np.array([10, 16]), 4, 2, driven=np.ones(3, bool))
