@@ -56,16 +56,18 @@ def load_executor(
     checkpoint: str | Path | None = None,
     seed: int | None = None,
     fast: bool = False,
+    replan_every: int | None = None,
 ):
     """A `policy.runner.WindowExecutor` for the shipped (or given) checkpoint; `fast` samples
-    with `policy.fast.make_fast` (the same windows up to float rounding, see docs/bench.md).
+    with `policy.fast.make_fast` (the same windows up to float rounding, see docs/bench.md);
+    `replan_every` k executes k actions per window (default: the checkpoint's h).
 
     Raises policy.errors.CheckpointError with the reason when it cannot be loaded.
     """
     from policy.runner import WindowExecutor
 
     policy = load_policy(task, method, device=device, checkpoint=checkpoint)
-    return WindowExecutor(policy, device=device, seed=seed, fast=fast)
+    return WindowExecutor(policy, device=device, seed=seed, fast=fast, replan_every=replan_every)
 
 
 def load_policy(task: str, method: str, device: str = "cpu", checkpoint: str | Path | None = None):

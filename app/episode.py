@@ -259,6 +259,11 @@ class PolicyDriver:
         executed). Nothing changes until `receive`."""
         self.settle()
         ex = self.executor
+        if ex.replan_every != ex.execution_horizon:
+            raise ValueError(
+                "Asynchronous replanning executes h actions per window; this executor replans "
+                f"every {ex.replan_every} of h = {ex.execution_horizon}."
+            )
         obs = policy_obs(env_obs, lang)
         future = ex.submit(
             obs,

@@ -89,6 +89,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "rounding; eager where none can be built, said once)",
     )
     p.add_argument(
+        "--replan-every",
+        type=int,
+        metavar="K",
+        help="duck/drum: execute K actions of each window, then replan (1 <= K <= the "
+        "checkpoint's h; default h). Diff-Control is still conditioned on the window of "
+        "[t - h, t - h + W): the last h actions executed, then the rest of the newest window",
+    )
+    p.add_argument(
         "--async",
         dest="asynchronous",
         action="store_true",
@@ -134,6 +142,10 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--delay-steps should be 0 or more.")
     if args.asynchronous and not info.simulated:
         raise CliError(f"--async applies to duck and drum, not {args.task}.")
+    if args.replan_every is not None and args.asynchronous:
+        raise CliError("--replan-every goes with synchronous replanning; drop --async.")
+    if args.replan_every is not None and not info.simulated:
+        raise CliError(f"--replan-every applies to duck and drum, not {args.task}.")
     if args.asynchronous and args.video:
         raise CliError("--video records synchronous episodes; drop --async or --video.")
     request = EvalRequest(
@@ -168,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint,
         seed=args.seed,
         fast=args.fast,
+        replan_every=_replan_every(args),
     )
     if args.delay_steps is not None and args.delay_steps >= executor.config.window:
         raise CliError(
@@ -181,6 +194,8 @@ def run(args: argparse.Namespace) -> int:
         "checkpoint": str(args.checkpoint or "assets"),
         "metrics": metrics,
     }
+    if args.replan_every is not None:
+        result["replan_every"] = executor.replan_every
     if args.fast:
         from policy.fast import sampler_backend
 
@@ -195,6 +210,13 @@ def run(args: argparse.Namespace) -> int:
             )
     sys.stdout.flush()
     return 0
+
+
+def _replan_every(args: argparse.Namespace) -> int | None:
+    """--replan-every, checked against the checkpoint's h by the executor (one line)."""
+    if args.replan_every is not None and args.replan_every < 1:
+        raise CliError(f"--replan-every should be at least 1. Got {args.replan_every}.")
+    return args.replan_every
 
 
 def _strike_count(args: argparse.Namespace) -> int | None:

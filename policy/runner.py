@@ -5,6 +5,11 @@ window for each observation, hands back the first `execution_horizon` actions of
 the window it generated as the condition of the next call (the state that makes Diff-Control
 stateful; stateless methods ignore it). Inputs and outputs are numpy arrays.
 
+`replan_every` k < h replans more often: `act` hands back the first k actions, and the next
+call's condition is still the window of [t - h, t - h + W) that training pairs with a window
+at t: the last h actions executed, then the rest of the newest window (for k = h exactly that
+window).
+
 With `fast=True` the windows come from `policy.fast.make_fast` (the same windows up to float
 rounding, several times faster). `submit`/`commit` sample the next window on a worker thread
 while the caller executes the current one (the demo's asynchronous world).
@@ -36,6 +41,8 @@ class WindowExecutor:
         sampler: what samples the windows, already built for this policy (e.g. another
             executor's `sampler`, so a second executor of the same policy shares its fast
             path); overrides `fast`.
+        replan_every: k, the actions `act` hands back per window, 1 <= k <= h (None: h, the
+            checkpoint's execution horizon).
     """
 
     def __init__(
@@ -46,7 +53,15 @@ class WindowExecutor:
         denoising_steps: int | None = None,
         fast: bool = False,
         sampler=None,
+        replan_every: int | None = None,
     ) -> None:
+        h = policy.config.execution_horizon
+        if replan_every is not None and not 1 <= replan_every <= h:
+            raise ConfigError(
+                f"replan_every should be between 1 and the execution horizon h = {h}. "
+                f"Got {replan_every}."
+            )
+        self.replan_every = h if replan_every is None else int(replan_every)
         self.policy = policy.to(device).eval()
         self.device = torch.device(device)
         self.sampler = policy if sampler is None else sampler
@@ -85,6 +100,7 @@ class WindowExecutor:
         self.last_samples: np.ndarray | None = None
         self.last_latency_ms = float("nan")
         self.calls = 0
+        self._executed = np.zeros((0, self.config.action_dim), np.float32)  # the last h, k < h
 
     def _check_window(self, window: np.ndarray) -> np.ndarray:
         window = np.asarray(window, dtype=np.float32)
@@ -239,5 +255,23 @@ class WindowExecutor:
         num_samples: int = 1,
         denoising_steps: int | None = None,
     ) -> np.ndarray:
-        """(h, A): the actions to execute before the next call."""
-        return self.plan(obs, num_samples, denoising_steps)[: self.execution_horizon]
+        """(k, A): the actions to execute before the next call (k = `replan_every`, h by
+        default)."""
+        window = self.plan(obs, num_samples, denoising_steps)
+        k, h = self.replan_every, self.execution_horizon
+        actions = window[:k]
+        if k < h:
+            self.prev_window = self._carried(window)
+            self._executed = np.concatenate([self._executed, actions])[-h:]
+        return actions
+
+    def _carried(self, window: np.ndarray) -> np.ndarray:
+        """The condition of the call k steps after `window`'s: the h actions executed by then
+        (the h - k before this window, padded at the episode's start with the first one, and
+        its own first k), then the rest of `window`, W in all."""
+        k, h = self.replan_every, self.execution_horizon
+        past = self._executed[max(0, len(self._executed) - (h - k)) :]
+        if len(past) < h - k:
+            first = self._executed[:1] if len(self._executed) else window[:1]
+            past = np.concatenate([np.repeat(first, h - k - len(past), axis=0), past])
+        return np.concatenate([past, window[: self.config.window - (h - k)]]).astype(np.float32)

@@ -102,3 +102,35 @@ def test_reset_waits_for_a_window_still_sampling_so_seeded_episodes_repeat(dc):
     ex.sample = sample
     np.testing.assert_array_equal(ex.sample(obs), want)  # ... and then seeded the generator
     ex.close()
+
+
+def test_replanning_every_k_executes_k_and_keeps_the_window_training_pairs_with(dc):
+    """W = 8, h = 4, k = 2: after each call the condition of the next one covers
+    [t - h, t - h + W) of that next call: the last h executed actions, then the newest
+    window's rest; with k = h it is the newest window itself, as without the option."""
+    obs = {"state": np.array([0.2], dtype=np.float32)}
+    ex = WindowExecutor(dc, seed=3, replan_every=2)
+    a0 = ex.act(obs)
+    w0 = ex.last_window.copy()
+    assert a0.shape == (2, 1) and np.array_equal(a0, w0[:2])
+    # Two executed before the next call at step 2: [-2, 6) = the first action padded, then w0.
+    assert np.array_equal(ex.prev_window, np.concatenate([w0[:1], w0[:1], w0[:6]]))
+    a1 = ex.act(obs)
+    w1 = ex.last_window.copy()
+    # The call at step 4 is conditioned on [0, 8): a0, a1, then w1 from its third action.
+    assert np.array_equal(ex.prev_window, np.concatenate([a0, a1, w1[2:6]]))
+    ex.act(obs)
+    w2 = ex.last_window.copy()
+    assert np.array_equal(ex.prev_window, np.concatenate([a1, w2[:2], w2[2:6]]))
+    same = WindowExecutor(dc, seed=3, replan_every=4)
+    default = WindowExecutor(dc, seed=3)
+    for _ in range(3):
+        assert np.array_equal(same.act(obs), default.act(obs))
+        assert np.array_equal(same.prev_window, same.last_window)
+        assert np.array_equal(same.prev_window, default.prev_window)
+    ex.reset()
+    ex.act(obs)
+    assert np.array_equal(ex.prev_window[:2], np.repeat(ex.last_window[:1], 2, axis=0))
+    for bad in (0, 5):
+        with pytest.raises(ConfigError, match="between 1 and the execution horizon h = 4"):
+            WindowExecutor(dc, replan_every=bad)
