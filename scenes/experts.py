@@ -149,6 +149,7 @@ class DuckExpert(_Expert):
         self.lift_xy: np.ndarray | None = None
         self.phase, self.wait, self.after_wait = "approach", 0, ""
         self.seen_duck = None
+        self.first_approach_height: float | None = None  # set by take_over
 
     def take_over(self, obs: dict[str, np.ndarray], command: np.ndarray) -> None:
         """Take over an episode that another driver began (DAgger-style data,
@@ -156,7 +157,10 @@ class DuckExpert(_Expert):
         commanded, on the side its bowl leads towards (the sign of its commanded yaw against
         the line robot -> duck) with this demonstration's own turn, and start again from
         the approach. Every other draw (speeds, depth, pauses, the near miss) stays the
-        episode's. Call it before the expert's first action of the takeover step."""
+        episode's, except that its first approach goes no higher than the driver left the bowl
+        (at least 1 cm above the water): a person taking the controls goes on from where the
+        arm is rather than lifting first. Call it before the expert's first action of the
+        takeover step."""
         command = np.asarray(command, dtype=np.float64)
         if command.shape != (7,) or not np.all(np.isfinite(command)):
             raise SceneError(
@@ -169,6 +173,8 @@ class DuckExpert(_Expert):
         relative = np.angle(np.exp(1j * (command[5] - np.arctan2(duck[1], duck[0]))))
         side = 1.0 if relative > 0 else -1.0
         self._plan_scoop(side * self.turn_size, command[:3])
+        left_at = command[2] - self.surface
+        self.first_approach_height = float(np.clip(left_at, 0.01, self.approach_height))
 
     def _blind(self) -> bool:
         """Whether this expert acts without seeing now (a last-seen expert behind the board)."""
@@ -192,7 +198,10 @@ class DuckExpert(_Expert):
             if self.wait <= 0:
                 self.phase = self.after_wait
         elif self.phase == "approach":
-            goal = np.array([*behind, self.surface + self.approach_height])
+            height = self.approach_height
+            if self.attempts == 1 and self.first_approach_height is not None:
+                height = self.first_approach_height
+            goal = np.array([*behind, self.surface + height])
             self.target = _toward(tcp, goal, self.approach_speed * self.dt)
             if np.linalg.norm(self.target - goal) < 0.01:
                 self._pause_then("descend", self.pause)

@@ -419,3 +419,27 @@ def test_takeover_flags_are_explained_and_a_bad_checkpoint_is_one_line(tmp_path,
     with pytest.raises(SystemExit):
         main([*base, "--takeover-from", "x", "--takeover-steps", "9-3"])
     assert "expected 1 <= A <= B" in capsys.readouterr().err
+
+
+def test_taking_over_a_low_bowl_the_expert_does_not_lift_it_first():
+    import scenes
+    from scenes.dataset import Takeover
+
+    env = scenes.make("duck", image_size=SIZE)
+    surface = env.unwrapped.surface_z
+    lead = _lead_to(1.1, [])
+
+    def low(env, obs, info, step):  # the same drive, the bowl commanded 2 cm above the water
+        action = lead(env, obs, info, step)
+        action[2] = surface + 0.02
+        return action
+
+    try:
+        episode, info = record_episode(
+            env, scenes.expert(env), 3, takeover=Takeover(drive=low, steps=(12, 12))
+        )
+    finally:
+        env.close()
+    z = episode["action"][:, 2]
+    assert z[11] < surface + 0.03  # the driver left the bowl low ...
+    assert z[12:20].max() <= z[11] + 1e-6  # ... and the expert went on from there, not up
