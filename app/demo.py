@@ -95,8 +95,8 @@ def run(args: argparse.Namespace) -> int:
         if is_loopback(app.host)
         else app.url
     )
-    print(f"diffcontrol demo: open {url} in a browser (Ctrl-C to stop)", flush=True)
-    try:
+    try:  # entered before the URL is printed: a Ctrl-C right after it still stops cleanly
+        print(f"diffcontrol demo: open {url} in a browser (Ctrl-C to stop)", flush=True)
         while True:
             time.sleep(0.5)
     except KeyboardInterrupt:
