@@ -137,25 +137,23 @@ def run(args: argparse.Namespace) -> int:
 
 class PolicyLead:
     """A trained policy as the driver of a takeover episode's first steps
-    (`scenes.dataset.Takeover.drive`): a window every h steps from its
-    `policy.runner.WindowExecutor`, Diff-Control conditioned on its own previous window, as
-    in an evaluation rollout with the camera as the collection renders it."""
+    (`scenes.dataset.Takeover.drive`): the evaluation's `app.episode.PolicyDriver`, one plan
+    every h steps, Diff-Control conditioned on its own previous window, with the camera as
+    the collection renders it."""
 
-    def __init__(self, executor, encoder) -> None:
-        self.executor, self.encoder = executor, encoder
+    def __init__(self, driver, encoder) -> None:
+        self.driver, self.encoder = driver, encoder
         self.queue: list = []
         self.lang = None
 
     def __call__(self, env, obs: dict, info: dict, step: int):
-        from app.observation import policy_obs
-
         if step == 0:
             unwrapped = env.unwrapped
-            self.executor.reset(seed=int(unwrapped.episode_seed))
+            self.driver.reset(env, int(unwrapped.episode_seed))
             self.lang = self.encoder.encode_one(unwrapped.instruction)
             self.queue = []
         if not self.queue:
-            self.queue = list(self.executor.act(policy_obs(obs, self.lang)))
+            self.queue = list(self.driver.plan(obs, info, self.lang, step).actions)
         return self.queue.pop(0)
 
 
@@ -163,6 +161,7 @@ def _takeover(args: argparse.Namespace):
     """The `Takeover` of --takeover-from / --takeover-steps (one line for a bad checkpoint)."""
     from app.checkpoints import load_executor
     from app.cli import CliError
+    from app.episode import PolicyDriver
     from policy.checkpoint import read_checkpoint_config
     from policy.errors import CheckpointError
     from policy.language import get_text_encoder
@@ -173,7 +172,7 @@ def _takeover(args: argparse.Namespace):
         executor = load_executor(args.task, method, checkpoint=args.takeover_from, fast=True)
     except CheckpointError as exc:
         raise CliError(f"--takeover-from: {exc}") from None
-    lead = PolicyLead(executor, get_text_encoder())
+    lead = PolicyLead(PolicyDriver(executor), get_text_encoder())
     steps = args.takeover_steps or TAKEOVER_STEPS
     return Takeover(drive=lead, steps=steps, name=f"{method} {args.takeover_from}")
 

@@ -484,12 +484,7 @@ def handover(method, seeds, at_step=20, occlude=False, checkpoint=None, denoisin
             taker.actions = np.stack(actions)
             took = Episode(env, taker, seed, perturbations=schedule if occlude else []).run()
             rows.append(
-                {
-                    "seed": seed,
-                    "blind_from": blind_from,
-                    "expert_blind": bool(ran.success),
-                    "policy": bool(took.success),
-                }
+                {"seed": seed, "expert_blind": bool(ran.success), "policy": bool(took.success)}
             )
     finally:
         env.close()
@@ -500,7 +495,9 @@ def _fmt_handover(method: str, rows: list[dict], at_step: int, occlude: bool) ->
     n = len(rows)
     exp = sum(r["expert_blind"] for r in rows)
     pol = sum(r["policy"] for r in rows)
-    blind_from = rows[0]["blind_from"] if rows else "-"
+    from app.catalogue import EvalProtocol
+
+    blind_from = EvalProtocol().occlude_from_step
     view = f"blocked from step {blind_from}" if occlude else "camera clear"
     return (
         f"{method} taking over at step {at_step} ({view}): {pol}/{n} scoop; the last-seen "

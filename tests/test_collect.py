@@ -443,3 +443,18 @@ def test_taking_over_a_low_bowl_the_expert_does_not_lift_it_first():
     z = episode["action"][:, 2]
     assert z[11] < surface + 0.03  # the driver left the bowl low ...
     assert z[12:20].max() <= z[11] + 1e-6  # ... and the expert went on from there, not up
+
+
+def test_takeover_from_the_shipped_diff_control_drives_the_first_k_steps(tmp_path):
+    """The CLI path: the shipped policy drives (PolicyLead), the expert finishes."""
+    from scenes.dataset import Takeover
+
+    out = tmp_path / "duck.zarr"
+    args = ["collect", "--task", "duck", "--episodes", "1", "--no-progress", "--out", str(out)]
+    ckpt = str(Path(__file__).resolve().parents[1] / "assets/checkpoints/duck/diff_control")
+    assert main([*args, "--takeover-from", ckpt, "--occlusion-fraction", "0"]) == 0
+    group = open_dataset(out)
+    k = Takeover(drive=print).steps_for(int(group["meta/seed"][0]))
+    driven = group["data/driven"][:]
+    assert driven.tolist() == [1] * k + [0] * (len(driven) - k)
+    assert group.attrs["takeover"][0]["driver"].startswith("diff_control ")

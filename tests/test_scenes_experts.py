@@ -3,23 +3,12 @@ is measured by `python scripts/expert_success.py`, not by a test)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 import scenes
 from scenes.experts import MAX_PAUSE, MISS_OFFSET, DuckExpert
-
-
-def load_script(name):
-    """scripts/NAME.py as a module (scripts/ is not a package)."""
-    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests.policy_helpers import load_script
 
 
 def run_episode(env, policy, seed):
