@@ -18,7 +18,7 @@ from app.cli import seed_type
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from app.catalogue import task_names
-    from scenes.experts import BLOCKED_VIEWS
+    from scenes.experts import BLOCKED_VIEWS, DUCK_APPROACHES
 
     parser.add_argument(
         "--task", required=True, choices=task_names(simulated=True), help="which task"
@@ -54,6 +54,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="what the duck expert acts on behind the board: the simulator's duck "
         "(true-state, the default) or where it last saw it (last-seen), as a person whose view "
         "is blocked; stored in the dataset, a resume must repeat it",
+    )
+    parser.add_argument(
+        "--duck-approach",
+        choices=DUCK_APPROACHES,
+        default="side",
+        help="how the duck expert reaches the side it drew: head for it from the first step "
+        "(side, the default) or first bring the bowl over the duck, both sides alike, and "
+        "swing out and down to the side from there (over; docs/scenes.md); stored in the "
+        "dataset, a resume must repeat it",
     )
     parser.add_argument(
         "--approach-noise",
@@ -126,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
         blocked_view=args.blocked_view,
         approach_noise=args.approach_noise,
         takeover=takeover,
+        duck_approach=args.duck_approach,
     )
     skipped = f", {len(result.skipped_seeds)} failed seeds skipped" if result.skipped_seeds else ""
     print(

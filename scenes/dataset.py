@@ -466,6 +466,7 @@ def collect(
     blocked_view: str = "true-state",
     approach_noise: float = 0.0,
     takeover: Takeover | None = None,
+    duck_approach: str = "side",
 ) -> CollectResult:
     """Record successful expert demonstrations until the dataset holds `episodes` of them.
 
@@ -475,13 +476,15 @@ def collect(
     `occlusion_interval`; default `DEFAULT_OCCLUSION_FRACTION[task]`).
     `counts` (drum): the strike counts, taken in turn episode by episode (default: 3 only).
     `blocked_view`: what the duck expert acts on behind the board (`BLOCKED_VIEWS`).
+    `duck_approach`: how the duck expert reaches the side it drew (`DUCK_APPROACHES`;
+    stored in attrs "duck_approach", which a resumed collection must repeat).
     `approach_noise`: the scale of `ApproachNoise` on the duck's executed commands (0: none).
     `takeover` (duck): a driver commands each new episode's first steps (`Takeover`); a
     dataset may mix such episodes with pure ones, and attrs "takeover" lists from which
     episode on which driver drove.
     """
     from scenes import expert, make
-    from scenes.experts import BLOCKED_VIEWS
+    from scenes.experts import BLOCKED_VIEWS, DUCK_APPROACHES
 
     config = task_config(task)  # rejects unknown tasks before touching the disk
     if episodes < 1:
@@ -496,6 +499,12 @@ def collect(
         raise DatasetError(
             f"--blocked-view must be one of {', '.join(BLOCKED_VIEWS)}, got {blocked_view!r}."
         )
+    if duck_approach not in DUCK_APPROACHES:
+        raise DatasetError(
+            f"--duck-approach must be one of {', '.join(DUCK_APPROACHES)}, got {duck_approach!r}."
+        )
+    if duck_approach != "side" and task != "duck":
+        raise DatasetError("--duck-approach applies to the duck expert only.")
     approach_noise = float(approach_noise)
     if not (np.isfinite(approach_noise) and 0.0 <= approach_noise <= MAX_APPROACH_NOISE):
         raise DatasetError(
@@ -516,6 +525,8 @@ def collect(
     _check_counts(group, counts, done, out)
     _check_recorded(group, done, "blocked_view", blocked_view, "true-state", "--blocked-view", out)
     _check_recorded(group, done, "approach_noise", approach_noise, 0.0, "--approach-noise", out)
+    if task == "duck":
+        _check_recorded(group, done, "duck_approach", duck_approach, "side", "--duck-approach", out)
     if takeover is not None and done < episodes:
         history = list(group.attrs.get("takeover", []))
         history.append(
@@ -523,7 +534,7 @@ def collect(
         )
         group.attrs["takeover"] = history
     env = make(task, image_size=image_size)
-    policy = expert(env, blocked_view=blocked_view)
+    policy = expert(env, blocked_view=blocked_view, approach=duck_approach)
     skipped: list[int] = []
     bar = None
     if progress:

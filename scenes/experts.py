@@ -56,6 +56,13 @@ MAX_PAUSE = 5
 MISS_PROBABILITY = 0.2  # demonstrations whose first slide passes beside the duck
 MISS_OFFSET = (0.09, 0.11)  # how far beside the duck a near miss slides (m), beyond the rim
 MAX_ATTEMPTS = 3
+# How the duck expert's first attempt reaches the side it drew (`approach`): "side" heads
+# for that side's start point from the first step; "over" first brings the bowl over the
+# duck, both sides alike, hesitates there, then swings out and down to the side in one quick
+# committed motion. docs/scenes.md, "Duck expert".
+DUCK_APPROACHES = ("side", "over")
+OVER_CLEARANCE = 0.045  # the bowl over the duck: this far above the approach height (m)
+SWING_SPEED = (0.25, 0.35)  # the swing from over the duck to the side (m/s)
 # What the duck expert does while the occluder blocks the camera (`blocked_view`):
 # "true-state" acts on the simulator's duck as if it still saw it; "last-seen" acts on what
 # the camera showed at its last clear step, as a person whose view is blocked does.
@@ -86,8 +93,16 @@ class DuckExpert(_Expert):
     """
 
     def __init__(
-        self, env: gymnasium.Env, strategy: str | None = None, blocked_view: str = "true-state"
+        self,
+        env: gymnasium.Env,
+        strategy: str | None = None,
+        blocked_view: str = "true-state",
+        approach: str = "side",
     ) -> None:
+        if approach not in DUCK_APPROACHES:
+            raise SceneError(
+                f"approach must be one of {', '.join(DUCK_APPROACHES)}, got {approach!r}."
+            )
         if strategy not in (None, *DUCK_STRATEGIES):
             raise SceneError(
                 f"strategy must be one of {', '.join(DUCK_STRATEGIES)} or None, got {strategy!r}."
@@ -99,6 +114,7 @@ class DuckExpert(_Expert):
         super().__init__(env)
         self.forced = strategy
         self.blocked_view = blocked_view
+        self.approach = approach
         self.seen_duck: np.ndarray | None = None
 
     def _begin(self, rng: np.random.Generator, obs: dict[str, np.ndarray]) -> None:
@@ -128,7 +144,11 @@ class DuckExpert(_Expert):
         margin = LADLE_RADIUS + 0.025
         self.room = np.array([env.tank_bounds[0, :2] + margin, env.tank_bounds[1, :2] - margin])
         self.turn_size = abs(side_angle)
+        # Drawn last, so that the "side" expert's draws are those it always made.
+        self.swing_speed = rng.uniform(*SWING_SPEED) if self.approach == "over" else 0.0
         self._plan_scoop(side_angle, obs["ee_pose"][:3])
+        if self.approach == "over":
+            self.phase = "over"
 
     def _plan_scoop(self, side_angle: float, start: np.ndarray) -> None:
         """Fix the scoop direction from where the duck is now, the bowl's path starting at
@@ -143,6 +163,7 @@ class DuckExpert(_Expert):
                 break
         self.strategy = "right" if turn > 0 else "left"
         self.yaw = base_angle + turn
+        self.common_yaw = base_angle  # over the duck the bowl points away from the robot
         self.u = u
         self.target = np.asarray(start, dtype=np.float64).copy()
         self.attempts = 1
@@ -193,10 +214,27 @@ class DuckExpert(_Expert):
         tcp = self.target
         duck = self._duck_aim()
         behind = np.clip(duck - self.u * self.standoff, self.room[0], self.room[1])
+        yaw = self.yaw
+        if self.phase == "over" or (self.phase == "wait" and self.after_wait == "swing"):
+            yaw = self.common_yaw
         if self.phase == "wait":  # a hesitation: hold the pose, then go on
             self.wait -= 1
             if self.wait <= 0:
                 self.phase = self.after_wait
+        elif self.phase == "over":  # both sides alike: the bowl over the duck, lined up
+            goal = np.array([*duck, self.surface + self.approach_height + OVER_CLEARANCE])
+            self.target = _toward(tcp, goal, self.approach_speed * self.dt)
+            if np.linalg.norm(self.target - goal) < 0.01:
+                self.swing_from = self.target.copy()
+                self._pause_then("swing", self.pause)
+        elif self.phase == "swing":  # out and down to the drawn side in one committed motion
+            goal = np.array([*behind, self.surface + self.approach_height])
+            self.target = _toward(tcp, goal, self.swing_speed * self.dt)
+            total = np.linalg.norm(goal - self.swing_from)
+            done = 1.0 - np.linalg.norm(goal - self.target) / max(total, 1e-6)
+            yaw = self.common_yaw + float(np.clip(done, 0.0, 1.0)) * (self.yaw - self.common_yaw)
+            if np.linalg.norm(self.target - goal) < 0.005:
+                self.phase = "descend"  # lined up beside the duck: no second hesitation
         elif self.phase == "approach":
             height = self.approach_height
             if self.attempts == 1 and self.first_approach_height is not None:
@@ -232,7 +270,7 @@ class DuckExpert(_Expert):
                 else:  # the duck is still in the water: go round and come again
                     self.attempts += 1
                     self._pause_then("approach", self.pause_again)
-        return np.array([*self.target, self.tilt[0], self.tilt[1], self.yaw, 0.0])
+        return np.array([*self.target, self.tilt[0], self.tilt[1], yaw, 0.0])
 
     def _missing(self) -> bool:
         """Whether the current attempt is this demonstration's drawn near miss."""
@@ -304,7 +342,7 @@ class DrumExpert(_Expert):
 
 
 def expert(
-    env: gymnasium.Env, blocked_view: str = "true-state"
+    env: gymnasium.Env, blocked_view: str = "true-state", approach: str = "side"
 ) -> Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]:
     """The scripted expert of a duck or drum env: a callable (obs, info) -> action (7,).
 
@@ -319,7 +357,7 @@ def expert(
             f"blocked_view must be one of {', '.join(BLOCKED_VIEWS)}, got {blocked_view!r}."
         )
     if task == "duck":
-        return DuckExpert(env, blocked_view=blocked_view)
+        return DuckExpert(env, blocked_view=blocked_view, approach=approach)
     if task == "drum":
         return DrumExpert(env)
     raise SceneError(

@@ -1,7 +1,7 @@
 """Is the mean of two duck strategies a scoop? Replays the elementwise average of the left and
 right demonstrations of the same scene, open loop, and counts how often it succeeds.
 
-    python scripts/duck_average_check.py [--seeds 20] [--first 0]
+    python scripts/duck_average_check.py [--seeds 20] [--first 0] [--duck-approach over]
 
 For each seed the duck expert is run twice on the same scene with the side forced (every
 other draw is shared), then the average of the two action sequences (the shorter padded with
@@ -19,7 +19,7 @@ import numpy as np
 
 import scenes
 from app.episode import Episode, ExpertDriver, ReplayDriver
-from scenes.experts import DuckExpert
+from scenes.experts import DUCK_APPROACHES, DuckExpert
 
 
 def run(env, seed: int, policy=None, actions: np.ndarray | None = None):
@@ -34,15 +34,15 @@ def run(env, seed: int, policy=None, actions: np.ndarray | None = None):
     return episode.info, np.array(issued)
 
 
-def average_of_strategies(env, seed: int) -> dict:
+def average_of_strategies(env, seed: int, approach: str = "side") -> dict:
     """Run left, right, and their average on scene `seed`; returns what happened."""
     out: dict = {"seed": seed}
     actions = {}
     for side in ("left", "right"):
-        expert = DuckExpert(env, side)
+        expert = DuckExpert(env, side, approach=approach)
         info, actions[side] = run(env, seed, policy=expert)
         out[side] = bool(info["success"])
-        out[f"{side}_yaw"] = float(actions[side][0, 5])
+        out[f"{side}_yaw"] = float(expert.yaw)  # the side's scoop yaw (its first attempt's)
         out[f"{side}_realised"] = expert.strategy
     steps = max(len(a) for a in actions.values())
     padded = [
@@ -61,11 +61,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--first", type=int, default=0, help="first seed (default 0)")
+    parser.add_argument(
+        "--duck-approach", choices=DUCK_APPROACHES, default="side", help="the expert's approach"
+    )
     args = parser.parse_args()
     env = scenes.make("duck", camera=False)
     rows = []
     for seed in range(args.first, args.first + args.seeds):
-        row = average_of_strategies(env, seed)
+        row = average_of_strategies(env, seed, args.duck_approach)
         rows.append(row)
         print(
             f"seed {seed}: left {row['left']}, right {row['right']}, left replayed "

@@ -3,6 +3,7 @@
     python scripts/expert_success.py [--seeds 100] [--first-seed 0] [--task duck drum]
                                      [--quiet-time S] [--counts 1,2,3,4,5]
                                      [--occlude-from STEP] [--blocked-view last-seen]
+                                     [--duck-approach over]
 
 Prints one line per task (per strike count for the drum); the camera is off (it does not
 change the physics). `--occlude-from STEP` blocks the view from that control step to the end,
@@ -22,7 +23,7 @@ from app.catalogue import task
 from app.episode import Episode, ExpertDriver, Occlude
 from scenes import expert
 from scenes.drum_instructions import check_count
-from scenes.experts import BLOCKED_VIEWS
+from scenes.experts import BLOCKED_VIEWS, DUCK_APPROACHES
 
 
 def main() -> None:
@@ -40,6 +41,12 @@ def main() -> None:
         choices=BLOCKED_VIEWS,
         default="true-state",
         help="what the duck expert acts on behind the board (default true-state)",
+    )
+    parser.add_argument(
+        "--duck-approach",
+        choices=DUCK_APPROACHES,
+        default="side",
+        help="how the duck expert reaches its side (docs/scenes.md; default side)",
     )
     parser.add_argument("--task", nargs="+", default=["duck", "drum"])
     parser.add_argument(
@@ -67,7 +74,9 @@ def main() -> None:
         env = task(task_name).make_env(camera=False, **options)
         if args.quiet_time is not None and task_name == "drum":
             env.unwrapped.counter.quiet_time = args.quiet_time
-        driver = ExpertDriver(partial(expert, blocked_view=args.blocked_view))
+        driver = ExpertDriver(
+            partial(expert, blocked_view=args.blocked_view, approach=args.duck_approach)
+        )
         schedule = [] if args.occlude_from is None else [Occlude(start=args.occlude_from)]
         lengths, failed = [], []
         start = time.perf_counter()
@@ -84,6 +93,8 @@ def main() -> None:
         name = task_name if count is None else f"{task_name} N={count}"
         if args.occlude_from is not None:
             name += f", blocked from step {args.occlude_from} ({args.blocked_view})"
+        if task_name == "duck" and args.duck_approach != "side":
+            name += f", approach {args.duck_approach}"
         print(
             f"{name}: {args.seeds - len(failed)}/{args.seeds} seeds succeed; episode length "
             f"{np.mean(lengths):.1f} +- {np.std(lengths):.1f} steps (min {min(lengths)}, "

@@ -338,6 +338,23 @@ def test_approach_noise_is_recorded_checked_and_refused_where_it_does_not_apply(
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "y.zarr").exists()
 
 
+def test_the_duck_approach_is_recorded_checked_and_refused_where_it_does_not_apply(tmp_path):
+    out = tmp_path / "duck.zarr"
+    over = collect("duck", 1, out, seed=2, image_size=SIZE, progress=False,
+                   occlusion_fraction=0.0, duck_approach="over")  # fmt: skip
+    assert open_dataset(out).attrs["duck_approach"] == "over"
+    side = collect("duck", 1, tmp_path / "side.zarr", seed=2, image_size=SIZE, progress=False,
+                   occlusion_fraction=0.0)  # fmt: skip
+    assert over.steps != side.steps  # the same seed, another path to the duck
+    with pytest.raises(DatasetError, match="collected with --duck-approach over"):
+        collect("duck", 2, out, seed=2, image_size=SIZE, progress=False, occlusion_fraction=0.0)
+    with pytest.raises(DatasetError, match="must be one of side, over"):
+        collect("duck", 1, tmp_path / "x.zarr", image_size=SIZE, duck_approach="straight")
+    with pytest.raises(DatasetError, match="duck expert only"):
+        collect("drum", 1, tmp_path / "y.zarr", image_size=SIZE, duck_approach="over")
+    assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "y.zarr").exists()
+
+
 def _lead_to(side: float, steps: list):
     """A takeover driver that slides the bowl 6 cm towards the duck with its yaw turned
     `side` rad from the line robot -> duck, a pose the expert would not take itself."""

@@ -246,3 +246,43 @@ def test_expert_success_blocks_the_view_and_refuses_a_negative_step(monkeypatch,
     with pytest.raises(SystemExit):
         script.main()
     assert "--occlude-from must be a control step" in capsys.readouterr().err
+
+
+def _over_run(duck, seed, side):
+    """Commands and the duck's position at each step of an "over" demonstration."""
+    policy = DuckExpert(duck, side, approach="over")
+    obs, info = duck.reset(seed=seed)
+    commands, ducks = [], []
+    for _ in range(60):
+        commands.append(policy(obs, info))
+        ducks.append(duck.unwrapped.duck_pos[:2].copy())
+        obs, _, terminated, truncated, info = duck.step(commands[-1])
+        if terminated or truncated:
+            break
+    return np.array(commands), np.array(ducks)
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_the_over_approach_is_one_path_for_both_sides_then_a_quick_committed_swing(duck, seed):
+    """Left and right give the same commands until the bowl is over the duck, above its
+    head; then, within six steps (less than the execution horizon h = 8), they are on
+    opposite sides of it."""
+    left, ducks = _over_run(duck, seed, "left")
+    right, _ = _over_run(duck, seed, "right")
+    steps = min(len(left), len(right))
+    same = np.all(left[:steps] == right[:steps], axis=1)
+    split = int(np.argmin(same))
+    assert split > 5 and same[:split].all()
+    over = left[split - 1]
+    assert np.linalg.norm(over[:2] - ducks[split - 1]) < 0.015  # over the duck
+    assert over[2] - duck.unwrapped.surface_z > 0.09  # clear of its head (about 5 cm)
+    apart = np.linalg.norm(left[split + 5, :2] - right[split + 5, :2])
+    assert apart > 0.15  # committed: the mean of the two would come down on the duck
+    assert abs(left[split + 5, 5] - right[split + 5, 5]) > 2.0  # yaws turned either way
+
+
+def test_the_over_approach_still_scoops_and_an_unknown_one_is_refused(duck):
+    info, _ = run_episode(duck, DuckExpert(duck, approach="over"), 2)
+    assert info["success"]
+    with pytest.raises(scenes.SceneError, match="approach must be one of"):
+        DuckExpert(duck, approach="straight")
