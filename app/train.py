@@ -51,6 +51,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "blocked view (default: the task's preset; 0 trains as the paper does)",
     )
     p.add_argument(
+        "--transition-when",
+        choices=("always", "blocked"),
+        help="diff_control only: condition every window on the previous one (always, the "
+        "paper's and the default) or only windows whose frame is the blocked view, the others "
+        "from the base alone (blocked; the data's recorded blocked frames give the view the "
+        "policy compares its frames with; docs/baselines.md)",
+    )
+    p.add_argument(
         "--window",
         type=int,
         help="windows of W actions instead of the task's (scenes/config.py): divisible by 4 and "
@@ -251,6 +259,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--init-transition-only goes with --method diff_control --init-from DIR.")
     if args.blind_transition_prob is not None and args.method != "diff_control":
         raise CliError("--blind-transition-prob only applies to --method diff_control.")
+    if args.transition_when is not None and args.method != "diff_control":
+        raise CliError("--transition-when only applies to --method diff_control.")
     if args.blind_transition_prob is not None and not 0 <= args.blind_transition_prob < 1:
         raise CliError(
             f"--blind-transition-prob should be in [0, 1). Got {args.blind_transition_prob}."
@@ -352,6 +362,8 @@ def run(args: argparse.Namespace) -> int:
             options["own_language"] = args.own_language
         if args.paraphrase_weight is not None:
             options["paraphrase_weight"] = args.paraphrase_weight
+        if args.transition_when is not None:
+            options["transition_when"] = args.transition_when
         if options.get("paraphrase_weight", 0) > 0:
             if getattr(dataset, "lang_bank", None) is None:
                 raise CliError(
@@ -373,6 +385,8 @@ def run(args: argparse.Namespace) -> int:
             meta["init_from"] = _start_from(
                 policy, args.init_from, args.task, transition_only=args.init_transition_only
             )
+        if policy.options.transition_when == "blocked":
+            meta["blocked_view"] = _set_blocked_view(policy, dataset, args.data)
         _say(rank, f"stage 2/2: transition model on the frozen base -> {out}")
         if args.own_prev_from:
             meta["own_previous"] = _use_own_previous(args, dataset, device, rank)
@@ -456,6 +470,10 @@ def _start_from(policy, directory: str, task_name: str, transition_only: bool = 
     own = {k for k in mine if k.startswith("transition.lang.")}
     if own and not own & set(theirs):
         theirs = {**theirs, **{k: mine[k] for k in own}}
+    # the blocked view of a gated run is set from this run's data afterwards (_set_blocked_view)
+    theirs = {k: v for k, v in theirs.items() if k != "blocked_view"}
+    if "blocked_view" in mine:
+        theirs["blocked_view"] = mine["blocked_view"]
     if not _same_shapes(theirs, mine):
         raise CliError(f"--init-from: {directory} is a Diff-Control of another architecture.")
     frozen = {name for name, p in policy.named_parameters() if not p.requires_grad}
@@ -511,6 +529,21 @@ def _use_own_previous(args, dataset, device, rank: int) -> dict:
         "prob": prob,
         "seconds": round(time.time() - started, 1),
     }
+
+
+def _set_blocked_view(policy, dataset, data) -> dict:
+    """Give a gated Diff-Control (transition_when="blocked") its blocked view: the mean of
+    the dataset's recorded blocked frames. Returns what config.json records of it."""
+    from policy.augment import blocked_frames
+
+    if dataset.image is None or dataset.occluded is None or not bool(dataset.occluded.any()):
+        raise CliError(
+            f"--transition-when blocked needs recorded blocked frames (data/occluded), and "
+            f"{data} has none: collect it with --occlusion-fraction above 0."
+        )
+    frames = blocked_frames(dataset.image.numpy(), dataset.occluded.numpy())
+    policy.set_blocked_view(frames)
+    return {"frames": len(frames), "from": str(data)}
 
 
 def _cache_frozen_features(policy, dataset, rank: int, progress: bool = True) -> bool:

@@ -33,6 +33,16 @@ nearby point of the same sphere; the noise trains the transition model to read t
 neighbourhood of its training phrasings rather than the points. 0 (the default) trains as the
 paper does.
 
+The transition model where the camera is blocked (`DiffControlOptions.transition_when =
+"blocked"`, this project's addition for the duck; docs/baselines.md): the paper conditions
+every window on the previous one. With this option the policy first reads its own frame: if
+it is the blocked view (within `blocked_distance` of the checkpoint's `blocked_view`, the
+mean of recorded frames of the occluder), the window is conditioned on the previous window
+as in the paper; if the camera sees, the base samples alone, as at an episode's first step.
+The image is the measurement and the previous window the prior; where the measurement says
+everything, this transition model, trained mostly on what to do without it, only costs. The
+default "always" is the paper's.
+
 Its own language projection (`DiffControlOptions.own_language`, this project's addition for the
 drum's held-out phrasings): in the paper both networks read the observation through the base's
 encoder, whose language projection (`ObservationEncoder.lang`, 384 -> 32) is frozen in stage
@@ -54,6 +64,9 @@ from policy.controlnet import ControlNet1D
 from policy.diffusion_policy import DiffusionOptions, DiffusionPolicy
 from policy.errors import ConfigError
 from policy.unet import ControlResiduals
+
+
+TRANSITION_WHEN = ("always", "blocked")
 
 
 @dataclass
@@ -79,6 +92,12 @@ class DiffControlOptions(DiffusionOptions):
         paraphrase_weight: with own_language, the weight of a loss that asks that projection
             to read two phrasings of the same meaning (a batch's ``lang`` and ``lang_alt``)
             alike (`paraphrase_spread`); 0 for none.
+        transition_when: "always" (the paper) conditions every window on the previous one;
+            "blocked" only windows whose frame is the blocked view (`DiffControlPolicy.sees`),
+            the others come from the base alone. Needs a camera and a `blocked_view`.
+        blocked_distance: "blocked" means a mean absolute difference from `blocked_view`
+            below this, in [0, 1] pixel units (recorded frames of the duck's board lie within
+            0.02 of their mean, frames of the tank 0.24 and more away).
     """
 
     blind_transition_prob: float = 0.0
@@ -87,9 +106,20 @@ class DiffControlOptions(DiffusionOptions):
     lang_noise: float = 0.0
     own_language: bool = False
     paraphrase_weight: float = 0.0
+    transition_when: str = "always"
+    blocked_distance: float = 0.1
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.transition_when not in TRANSITION_WHEN:
+            raise ConfigError(
+                f"`transition_when` should be one of {', '.join(TRANSITION_WHEN)}. "
+                f"Got transition_when={self.transition_when!r}."
+            )
+        if not 0.0 < self.blocked_distance < 1.0:
+            raise ConfigError(
+                f"`blocked_distance` should be in (0, 1). Got blocked_distance={self.blocked_distance}."
+            )
         if not 0.0 <= self.blind_transition_prob < 1.0:
             raise ConfigError(
                 "`blind_transition_prob` should be in [0, 1). "
@@ -134,6 +164,13 @@ class DiffControlPolicy(DiffusionPolicy):
             self.transition.add_module(
                 "lang", torch.nn.Linear(config.lang_dim, config.lang_features)
             )
+        if self.options.transition_when == "blocked":
+            if config.image_size is None:
+                raise ConfigError('transition_when="blocked" needs a camera (image_size).')
+            size = config.image_size
+            # set by `set_blocked_view` (training, or scripts/gate_transition.py); all zeros
+            # until then, which `previous_for` refuses
+            self.register_buffer("blocked_view", torch.zeros(3, size, size))
         self.freeze_base()
 
     @classmethod
@@ -154,12 +191,68 @@ class DiffControlPolicy(DiffusionPolicy):
         cfg = PolicyConfig.from_dict(data)
         policy = cls(cfg)
         missing, unexpected = policy.load_state_dict(base.state_dict(), strict=False)
-        assert not unexpected and all(k.startswith("transition.") for k in missing)
+        assert not unexpected and all(
+            k.startswith("transition.") or k == "blocked_view" for k in missing
+        )
         policy.transition.copy_from_base(policy.unet)
         if policy.options.own_language:
             policy.transition.lang.load_state_dict(policy.obs_encoder.lang.state_dict())
         policy.freeze_base()
         return policy
+
+    def set_blocked_view(self, frames: torch.Tensor) -> None:
+        """Store the blocked view that `transition_when="blocked"` compares frames with: the
+        mean of `frames`, (K, 3, H, H) in [0, 1] (`policy.augment.blocked_frames`), K >= 1."""
+        if self.options.transition_when != "blocked":
+            raise ConfigError('set_blocked_view is for transition_when="blocked".')
+        frames = torch.as_tensor(frames)
+        if frames.ndim != 4 or tuple(frames.shape[1:]) != tuple(self.blocked_view.shape):
+            raise ConfigError(
+                f"Blocked frames should have shape (K, {', '.join(map(str, self.blocked_view.shape))}). "
+                f"Got {tuple(frames.shape)}."
+            )
+        if len(frames) == 0 or not torch.isfinite(frames).all():
+            raise ConfigError("set_blocked_view needs at least one finite blocked frame.")
+        self.blocked_view.copy_(frames.float().mean(0).to(self.blocked_view))
+
+    def sees(self, image: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: whether each (B, 3, H, H) frame in [0, 1] is not the blocked view."""
+        view = self.blocked_view.float()
+        if not view.any():
+            raise ConfigError(
+                "This Diff-Control uses its transition model only where the camera is blocked "
+                '(transition_when="blocked") but holds no blocked view; build it with '
+                "scripts/gate_transition.py or train it with --transition-when blocked."
+            )
+        distance = (image.float() - view).abs().mean(dim=(1, 2, 3))
+        return distance >= self.options.blocked_distance
+
+    def previous_for(
+        self, obs: dict[str, torch.Tensor], prev_action: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        """The previous window to condition on: `prev_action` (the paper), or with
+        `transition_when="blocked"` None where every frame of the batch sees (the base alone).
+        A batch must be all blocked or all clear."""
+        if prev_action is None or self.options.transition_when == "always":
+            return prev_action
+        sees = self.sees(obs["image"])
+        if bool(sees.all()):
+            return None
+        if bool(sees.any()):
+            raise ConfigError(
+                'A Diff-Control with transition_when="blocked" samples a batch whose frames are '
+                "all blocked or all clear; split the batch."
+            )
+        return prev_action
+
+    def sample(
+        self, obs, num_samples=1, prev_action=None, generator=None, steps=None, sampler=None
+    ):
+        """As `DiffusionPolicy.sample`, with the previous window of `previous_for`."""
+        if prev_action is not None:
+            self.check_batch(obs, need_action=False)
+            prev_action = self.previous_for(obs, prev_action)
+        return super().sample(obs, num_samples, prev_action, generator, steps, sampler)
 
     def freeze_base(self) -> None:
         """requires_grad off for everything but the transition model."""

@@ -766,6 +766,8 @@ class FastSampler:
                 f"Denoising steps should be between 1 and {opts.num_train_timesteps}. Got {steps}."
             )
         b = policy.check_batch(obs, need_action=False)
+        if prev_action is not None and hasattr(policy, "previous_for"):
+            prev_action = policy.previous_for(obs, prev_action)  # a gated transition model
         if hands_to_eager(self.backend, b * num_samples):
             return policy.sample(obs, num_samples, prev_action, generator, steps, sampler)
         feature = self._encode(obs, b)

@@ -17,7 +17,7 @@ from policy.checkpoint import load_checkpoint
 from policy.diff_control import DiffControlPolicy
 from policy.errors import ConfigError
 from policy.runner import WindowExecutor
-from tests.policy_helpers import TINY_UNET, tiny_policy
+from tests.policy_helpers import TINY_UNET, tiny_policy, with_transition_when
 
 # Raw action units of the duck task are metres and radians; 1e-4 is far below any effect.
 ATOL = 1e-4
@@ -33,7 +33,12 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def shipped():
-    return {m: load_checkpoint(checkpoint_dir("duck", m)) for m in fast_methods()}
+    """The shipped duck checkpoints; Diff-Control with the transition model on every window
+    (the shipped one uses it only where the camera is blocked, tests/test_gated_transition.py),
+    so that these tests compare the transition model's path too."""
+    policies = {m: load_checkpoint(checkpoint_dir("duck", m)) for m in fast_methods()}
+    policies["diff_control"] = with_transition_when(policies["diff_control"], "always")
+    return policies
 
 
 def fast_methods():

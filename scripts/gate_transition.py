@@ -1,0 +1,111 @@
+"""Write a copy of a trained Diff-Control that uses its transition model only where the camera
+is blocked (`transition_when="blocked"`, docs/baselines.md), as `train --transition-when
+blocked` would have built it.
+
+    python scripts/gate_transition.py runs/duck_w24clear/dc assets/checkpoints/duck/diff_control \
+        --data data/duck_v4.zarr
+
+The weights are the source's, unchanged. What is added: the option in the config, and the
+blocked view the policy compares its frames with (the mean of up to 32 recorded blocked frames
+of `--data`, taken evenly over its `data/occluded` rows, as the blocked-view swap takes them).
+The config records where that view came from under `blocked_view`; the training log is
+copied beside it. Loading the copy gives a policy that samples exactly what the source does
+whenever its frame is the blocked view, and exactly what the source's base does otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def recorded_blocked_frames(data: Path):
+    """(K, 3, H, H) float in [0, 1]: up to `BANK_SIZE` blocked frames of the dataset, evenly
+    spread over its `data/occluded` rows (`policy.augment.blocked_frames`)."""
+    from policy.augment import BANK_SIZE, blocked_frames
+    from scenes.dataset import DatasetError, open_dataset
+
+    group = open_dataset(data)
+    if "data/occluded" not in group:
+        raise DatasetError(f"{data} records no blocked frames (no data/occluded).")
+    rows = np.flatnonzero(np.asarray(group["data/occluded"][:]).astype(bool))
+    if len(rows) == 0:
+        raise DatasetError(f"{data} has no blocked frames: collect it with --occlusion-fraction.")
+    if len(rows) > BANK_SIZE:
+        rows = rows[np.linspace(0, len(rows) - 1, BANK_SIZE).round().astype(int)]
+    image = np.asarray(group["data/image"].get_orthogonal_selection((rows,)))
+    return blocked_frames(image, np.ones(len(image), bool))
+
+
+def gate(source: Path, out: Path, data: Path, distance: float | None = None) -> Path:
+    from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_checkpoint
+    from policy.config import PolicyConfig
+    from policy.registry import build_policy
+
+    meta = read_checkpoint_config(source)
+    trained = load_checkpoint(source, method="diff_control")
+    config = trained.config.to_dict()
+    options = {**config["method_options"], "transition_when": "blocked"}
+    if distance is not None:
+        options["blocked_distance"] = distance
+    config["method_options"] = options
+    policy = build_policy(PolicyConfig.from_dict(config))
+    policy.load_state_dict({**trained.state_dict(), "blocked_view": policy.blocked_view})
+    policy.load_normalizer_stats(trained.normalizer_stats())
+    frames = recorded_blocked_frames(data)
+    policy.set_blocked_view(frames)
+    extra = dict(meta)  # save_checkpoint writes its own keys (config, dtype, digest) anew
+    extra["blocked_view"] = {"frames": len(frames), "from": str(data)}
+    extra["gated_from"] = {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")}
+    save_checkpoint(
+        out,
+        policy,
+        training_steps=meta.get("training_steps", 0),
+        dataset_fingerprint=meta.get("dataset_fingerprint"),
+        half=meta.get("weights_dtype") == "float16",
+        extra=extra,
+    )
+    log = source / "train_log.jsonl"
+    if log.exists():
+        shutil.copyfile(log, out / "train_log.jsonl")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("source", type=Path, help="a Diff-Control checkpoint directory")
+    p.add_argument("out", type=Path, help="where to write the gated copy (not the source)")
+    p.add_argument(
+        "--data", type=Path, required=True, help="a dataset with recorded blocked frames"
+    )
+    p.add_argument(
+        "--blocked-distance",
+        type=float,
+        help="mean absolute pixel difference in [0, 1] below which a frame is the blocked "
+        "view (default: the option's, 0.1)",
+    )
+    args = p.parse_args(argv)
+    from policy.errors import PolicyError
+    from scenes.dataset import DatasetError
+
+    if args.out.resolve() == args.source.resolve():
+        p.error("write the copy elsewhere: OUT is the source")
+    try:
+        gate(args.source, args.out, args.data, args.blocked_distance)
+    except (PolicyError, DatasetError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out} (the transition model of {args.source} only where blocked)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
