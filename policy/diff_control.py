@@ -65,7 +65,6 @@ from policy.diffusion_policy import DiffusionOptions, DiffusionPolicy
 from policy.errors import ConfigError
 from policy.unet import ControlResiduals
 
-
 TRANSITION_WHEN = ("always", "blocked")
 
 
