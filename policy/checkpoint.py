@@ -89,6 +89,33 @@ def save_checkpoint(
     return directory
 
 
+def save_derived_checkpoint(
+    source: str | Path,
+    out: str | Path,
+    policy: Policy,
+    extra: dict[str, Any],
+    half: bool,
+) -> Path:
+    """Write `policy`, made from the checkpoint at `source`, as a checkpoint at `out` that keeps
+    what the source says of itself (its config.json's keys, training steps, data fingerprint)
+    with `extra` added, and a copy of its training log. For scripts that rewrite a trained
+    checkpoint (scripts/halve_checkpoint.py, scripts/gate_transition.py)."""
+    source, out = Path(source), Path(out)
+    meta = read_checkpoint_config(source)
+    save_checkpoint(
+        out,
+        policy,
+        training_steps=meta.get("training_steps", 0),
+        dataset_fingerprint=meta.get("dataset_fingerprint"),
+        half=half,
+        extra={**meta, **extra},  # save_checkpoint writes its own keys (dtype, digest) anew
+    )
+    log = source / LOG_FILE
+    if log.exists():
+        (out / LOG_FILE).write_bytes(log.read_bytes())
+    return out
+
+
 def read_checkpoint_config(directory: str | Path) -> dict[str, Any]:
     """The checkpoint's config.json, validated; raises CheckpointError."""
     directory = Path(directory)

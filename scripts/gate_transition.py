@@ -16,7 +16,6 @@ whenever its frame is the blocked view, and exactly what the source's base does 
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
@@ -44,7 +43,7 @@ def recorded_blocked_frames(data: Path):
 
 
 def gate(source: Path, out: Path, data: Path, distance: float | None = None) -> Path:
-    from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_checkpoint
+    from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_derived_checkpoint
     from policy.config import PolicyConfig
     from policy.registry import build_policy
 
@@ -60,21 +59,12 @@ def gate(source: Path, out: Path, data: Path, distance: float | None = None) -> 
     policy.load_normalizer_stats(trained.normalizer_stats())
     frames = recorded_blocked_frames(data)
     policy.set_blocked_view(frames)
-    extra = dict(meta)  # save_checkpoint writes its own keys (config, dtype, digest) anew
-    extra["blocked_view"] = {"frames": len(frames), "from": str(data)}
-    extra["gated_from"] = {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")}
-    save_checkpoint(
-        out,
-        policy,
-        training_steps=meta.get("training_steps", 0),
-        dataset_fingerprint=meta.get("dataset_fingerprint"),
-        half=meta.get("weights_dtype") == "float16",
-        extra=extra,
-    )
-    log = source / "train_log.jsonl"
-    if log.exists():
-        shutil.copyfile(log, out / "train_log.jsonl")
-    return out
+    extra = {
+        "blocked_view": {"frames": len(frames), "from": str(data)},
+        "gated_from": {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")},
+    }
+    half = meta.get("weights_dtype") == "float16"
+    return save_derived_checkpoint(source, out, policy, extra, half=half)
 
 
 def main(argv: list[str] | None = None) -> int:

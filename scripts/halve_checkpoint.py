@@ -14,7 +14,6 @@ source as its `--base` with `--half` holds exactly these rounded base weights.
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
@@ -22,26 +21,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def halve(source: Path, out: Path) -> Path:
-    from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_checkpoint
+    from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_derived_checkpoint
 
     meta = read_checkpoint_config(source)
-    policy = load_checkpoint(source)
-    extra = dict(meta)  # save_checkpoint writes its own keys (dtype, digest, time) anew
-    extra["halved_from"] = {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")}
-    if isinstance(extra.get("train_config"), dict):
-        extra["train_config"] = {**extra["train_config"], "half_weights": True}
-    save_checkpoint(
-        out,
-        policy,
-        training_steps=meta.get("training_steps", 0),
-        dataset_fingerprint=meta.get("dataset_fingerprint"),
-        half=True,
-        extra=extra,
-    )
-    log = source / "train_log.jsonl"
-    if log.exists():
-        shutil.copyfile(log, out / "train_log.jsonl")
-    return out
+    extra = {
+        "halved_from": {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")}
+    }
+    if isinstance(meta.get("train_config"), dict):
+        extra["train_config"] = {**meta["train_config"], "half_weights": True}
+    return save_derived_checkpoint(source, out, load_checkpoint(source), extra, half=True)
 
 
 def main(argv: list[str] | None = None) -> int:
