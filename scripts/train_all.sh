@@ -82,7 +82,9 @@ for task in $TASKS; do
       # (docs/evaluation.md, "The shipped duck Diff-Control: a base trained on clear frames"):
       # the same demonstrations without the occluder, a Diffusion Policy trained on them (the
       # paper's regime) and fine-tuned to W = 24; then a W = 24 transition model trained with
-      # the board on the board-trained W = 24 pair, and stage two again on the clear base.
+      # the board on the board-trained W = 24 pair, and stage two again on the clear base. It
+      # ships with its transition model used only where its frame is the blocked view
+      # (docs/evaluation.md, "The transition model where the camera is blocked").
       "$DC" collect --task duck --out "$DATA/duck_clear.zarr" --occlusion-fraction 0
       "$DC" train --task duck --method diffusion_policy --data "$DATA/duck_clear.zarr" \
         --out "$RUNS/duck/clear_dp" --half
@@ -96,7 +98,7 @@ for task in $TASKS; do
         --steps 12000 --lr 1e-3 --half --out "$RUNS/duck/w24_dc"
       "$DC" train --task duck --method diff_control --data "$DATA/duck.zarr" --window 24 \
         --base "$RUNS/duck/w24clear_dp" --init-from "$RUNS/duck/w24_dc" --init-transition-only \
-        --steps 8000 --lr 1e-3 --half --out "$RUNS/duck/w24clear_dc"
+        --steps 8000 --lr 1e-3 --half --transition-when blocked --out "$RUNS/duck/w24clear_dc"
       clear="assets/ablations/duck/clear_base_w24/diffusion_policy"
       rm -rf "$clear"
       python scripts/halve_checkpoint.py "$RUNS/duck/w24clear_dp" "$clear"
