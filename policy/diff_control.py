@@ -245,8 +245,14 @@ class DiffControlPolicy(DiffusionPolicy):
         return prev_action
 
     def sample(
-        self, obs, num_samples=1, prev_action=None, generator=None, steps=None, sampler=None
-    ):
+        self,
+        obs: dict[str, torch.Tensor],
+        num_samples: int = 1,
+        prev_action: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        steps: int | None = None,
+        sampler: str | None = None,
+    ) -> torch.Tensor:
         """As `DiffusionPolicy.sample`, with the previous window of `previous_for`."""
         if prev_action is not None:
             self.check_batch(obs, need_action=False)

@@ -90,6 +90,9 @@ class DuckExpert(_Expert):
     it aimed at its last clear step (the duck's drift since then unknown to it), and after a
     lift it cannot see whether the duck came up, so it holds, unless that lift ended its
     drawn near miss, which it made on purpose. docs/scenes.md, "Duck expert".
+    `approach`: "side" (the default) heads for the drawn side's start point from the first
+    step; "over" first brings the bowl over the duck, the same for both sides, hesitates there
+    and swings out and down to the side in one quick motion (`DUCK_APPROACHES`).
     """
 
     def __init__(
@@ -350,6 +353,7 @@ def expert(
     the duck, "" for the drum), set on the episode's first action. `blocked_view` (duck):
     what it acts on while the camera is blocked (`BLOCKED_VIEWS`, see `DuckExpert`); the
     drum expert counts hits from the touch sensor, which the board does not block.
+    `approach` (duck): how its first attempt reaches the side it drew (`DUCK_APPROACHES`).
     """
     task = getattr(env.unwrapped, "task", None)
     if blocked_view not in BLOCKED_VIEWS:

@@ -2,8 +2,8 @@
 is blocked (`transition_when="blocked"`, docs/baselines.md), as `train --transition-when
 blocked` would have built it.
 
-    python scripts/gate_transition.py runs/duck_w24clear/dc assets/checkpoints/duck/diff_control \
-        --data data/duck_v4.zarr
+    python scripts/gate_transition.py runs/duck/w24clear_dc runs/duck/w24clear_dc_gated \
+        --data data/duck.zarr
 
 The weights are the source's, unchanged. What is added: the option in the config, and the
 blocked view the policy compares its frames with (the mean of up to 32 recorded blocked frames
