@@ -95,8 +95,8 @@ class DiffControlOptions(DiffusionOptions):
             "blocked" only windows whose frame is the blocked view (`DiffControlPolicy.sees`),
             the others come from the base alone. Needs a camera and a `blocked_view`.
         blocked_distance: "blocked" means a mean absolute difference from `blocked_view`
-            below this, in [0, 1] pixel units (recorded frames of the duck's board lie within
-            0.02 of their mean, frames of the tank 0.24 and more away).
+            below this, in [0, 1] pixel units (how far a dataset's blocked and clear frames
+            lie from the view: `scripts/gate_transition.py` prints it).
     """
 
     blind_transition_prob: float = 0.0

@@ -9,7 +9,7 @@ The weights are the source's, unchanged. What is added: the option in the config
 blocked view the policy compares its frames with (the mean of up to 32 recorded blocked frames
 of `--data`, taken evenly over its `data/occluded` rows, as the blocked-view swap takes them).
 The config records where that view came from under `blocked_view`; the training log is
-copied beside it. Loading the copy gives a policy that samples exactly what the source does
+copied beside it. It prints how far the dataset's blocked and clear frames lie from the view. Loading the copy gives a policy that samples exactly what the source does
 whenever its frame is the blocked view, and exactly what the source's base does otherwise.
 """
 
@@ -40,6 +40,30 @@ def recorded_blocked_frames(data: Path):
         rows = rows[np.linspace(0, len(rows) - 1, BANK_SIZE).round().astype(int)]
     image = np.asarray(group["data/image"].get_orthogonal_selection((rows,)))
     return blocked_frames(image, np.ones(len(image), bool))
+
+
+def separation(policy, data: Path, rows: int = 256) -> tuple[float, float]:
+    """How far from the policy's blocked view the dataset's frames lie (mean absolute pixel
+    difference in [0, 1]): the largest over up to `rows` blocked frames and the smallest over
+    up to `rows` clear ones, each taken evenly over the dataset (NaN where there are none)."""
+    import torch
+
+    from scenes.dataset import open_dataset
+
+    group = open_dataset(data)
+    occluded = np.asarray(group["data/occluded"][:]).astype(bool)
+
+    def distances(pick: np.ndarray) -> torch.Tensor:
+        if len(pick) > rows:
+            pick = pick[np.linspace(0, len(pick) - 1, rows).round().astype(int)]
+        image = np.asarray(group["data/image"].get_orthogonal_selection((pick,)))
+        frames = torch.from_numpy(image).permute(0, 3, 1, 2).float() / 255.0
+        return (frames - policy.blocked_view.float()).abs().mean(dim=(1, 2, 3))
+
+    blocked, clear = np.flatnonzero(occluded), np.flatnonzero(~occluded)
+    farthest = float(distances(blocked).max()) if len(blocked) else float("nan")
+    nearest = float(distances(clear).min()) if len(clear) else float("nan")
+    return farthest, nearest
 
 
 def gate(source: Path, out: Path, data: Path, distance: float | None = None) -> Path:
@@ -93,7 +117,16 @@ def main(argv: list[str] | None = None) -> int:
     except (PolicyError, DatasetError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from policy.checkpoint import load_checkpoint
+
+    policy = load_checkpoint(args.out)
+    farthest, nearest = separation(policy, args.data)
     print(f"wrote {args.out} (the transition model of {args.source} only where blocked)")
+    print(
+        f"{args.data}: blocked frames within {farthest:.3f} of the blocked view, clear frames "
+        f"{nearest:.3f} or more away; a frame counts as blocked below "
+        f"{policy.options.blocked_distance:g}"
+    )
     return 0
 
 

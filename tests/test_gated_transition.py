@@ -117,7 +117,12 @@ def test_the_gate_script_writes_the_shipped_weights_with_the_datas_blocked_view(
     source = checkpoint_dir("duck", "diff_control")
     data = _duck_data(tmp_path, "blocked.zarr", 1.0)
     out = tmp_path / "gated"
+    capsys.readouterr()
     assert script.main([str(source), str(out), "--data", data]) == 0
+    said = capsys.readouterr().out
+    farthest, nearest = script.separation(load_checkpoint(out), data)
+    assert farthest < 0.1 <= nearest  # the data's own frames fall on the right side
+    assert f"blocked frames within {farthest:.3f}" in said and f"{nearest:.3f} or more" in said
     meta = read_checkpoint_config(out)
     assert meta["config"]["method_options"]["transition_when"] == "blocked"
     assert meta["blocked_view"]["from"] == data and meta["blocked_view"]["frames"] >= 1
