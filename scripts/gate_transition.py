@@ -9,8 +9,9 @@ The weights are the source's, unchanged. What is added: the option in the config
 blocked view the policy compares its frames with (the mean of up to 32 recorded blocked frames
 of `--data`, taken evenly over its `data/occluded` rows, as the blocked-view swap takes them).
 The config records where that view came from under `blocked_view`; the training log is
-copied beside it. It prints how far the dataset's blocked and clear frames lie from the view. Loading the copy gives a policy that samples exactly what the source does
-whenever its frame is the blocked view, and exactly what the source's base does otherwise.
+copied beside it. It prints how far the dataset's blocked and clear frames lie from the view.
+Loading the copy gives a policy that samples exactly what the source does whenever its frame
+is the blocked view, and exactly what the source's base does otherwise.
 """
 
 from __future__ import annotations
