@@ -180,11 +180,17 @@ def _obs(cfg):
 
 def load_policies(task: str) -> dict[str, object]:
     """method -> the shipped policy of `task`, in `method_order()`; methods without a
-    checkpoint are left out."""
+    checkpoint are left out. A Diff-Control gated to blocked frames comes ungated, so that
+    its row times the transition model (what it runs whenever the camera is blocked)."""
     from app.checkpoints import available_methods, load_policy
 
     usable = {m for m, why in available_methods(task).items() if why is None}
-    return {m: load_policy(task, m) for m in method_order() if m in usable}
+    policies = {m: load_policy(task, m) for m in method_order() if m in usable}
+    # The duck's Diff-Control runs its transition model only on blocked frames, and the
+    # bench's frames are not the board: time the transition model's path, the dearer one.
+    if hasattr(policies.get("diff_control"), "ungated"):
+        policies["diff_control"] = policies["diff_control"].ungated()
+    return policies
 
 
 def first_calls(policies: dict, obs: dict) -> tuple[dict, list[dict]]:

@@ -199,6 +199,20 @@ class DiffControlPolicy(DiffusionPolicy):
         policy.freeze_base()
         return policy
 
+    def ungated(self) -> DiffControlPolicy:
+        """This policy with the transition model on every window (`transition_when="always"`,
+        the paper's), the same weights and statistics; itself if it is not gated."""
+        if self.options.transition_when == "always":
+            return self
+        data = self.config.to_dict()
+        data["method_options"] = {**data["method_options"], "transition_when": "always"}
+        out = type(self)(PolicyConfig.from_dict(data))
+        weights = {k: v for k, v in self.state_dict().items() if k != "blocked_view"}
+        out.load_state_dict(weights)
+        out.load_normalizer_stats(self.normalizer_stats())
+        out.checkpoint_meta = getattr(self, "checkpoint_meta", {})
+        return out.to(self.blocked_view.device).train(self.training)
+
     def set_blocked_view(self, frames: torch.Tensor) -> None:
         """Store the blocked view that `transition_when="blocked"` compares frames with: the
         mean of `frames`, (K, 3, H, H) in [0, 1] (`policy.augment.blocked_frames`), K >= 1."""

@@ -59,15 +59,15 @@ def trained_like_base(seed: int = 1, **kw):
 
 def with_transition_when(policy, when: str):
     """A copy of a Diff-Control with `transition_when` set to `when` ("always": the paper's,
-    every window conditioned on the previous one; "blocked": a blocked view still to be set
-    with `set_blocked_view`). The weights are the policy's."""
+    `DiffControlPolicy.ungated`; "blocked": a blocked view still to be set with
+    `set_blocked_view`). The weights are the policy's."""
+    if when == "always":
+        return policy.ungated()
     data = policy.config.to_dict()
     data["method_options"] = {**data["method_options"], "transition_when": when}
     out = build_policy(PolicyConfig.from_dict(data))
     weights = {k: v for k, v in policy.state_dict().items() if k != "blocked_view"}
-    if when == "blocked":
-        weights["blocked_view"] = out.blocked_view
-    out.load_state_dict(weights)
+    out.load_state_dict({**weights, "blocked_view": out.blocked_view})
     out.load_normalizer_stats(policy.normalizer_stats())
     return out.eval()
 

@@ -165,3 +165,15 @@ def test_train_transition_when_blocked_takes_the_view_from_the_data(tmp_path, ca
     assert cli.main([*no_board, "--transition-when", "blocked", "--out", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "needs recorded blocked frames" in err, err
+
+
+def test_the_bench_times_the_transition_models_path_of_a_gated_diff_control(paper):
+    """`diffcontrol bench` feeds frames that are not the board: a gated Diff-Control would
+    time its base only, so the bench takes it ungated (the same weights)."""
+    from app.bench import load_policies
+
+    timed = load_policies("duck")["diff_control"]
+    assert timed.options.transition_when == "always"
+    for key, value in paper.state_dict().items():
+        assert torch.equal(value, timed.state_dict()[key]), key
+    assert paper.ungated() is paper
