@@ -199,19 +199,32 @@ class DiffControlPolicy(DiffusionPolicy):
         policy.freeze_base()
         return policy
 
-    def ungated(self) -> DiffControlPolicy:
-        """This policy with the transition model on every window (`transition_when="always"`,
-        the paper's), the same weights and statistics; itself if it is not gated."""
-        if self.options.transition_when == "always":
-            return self
+    def with_transition_when(
+        self, when: str, blocked_distance: float | None = None
+    ) -> DiffControlPolicy:
+        """A copy with `transition_when` set to `when` (and `blocked_distance`, if given): the
+        same weights, statistics and mode. A gated copy keeps this policy's blocked view if it
+        has one; otherwise its view is still to be set (`set_blocked_view`)."""
         data = self.config.to_dict()
-        data["method_options"] = {**data["method_options"], "transition_when": "always"}
+        options = {**data["method_options"], "transition_when": when}
+        if blocked_distance is not None:
+            options["blocked_distance"] = blocked_distance
+        data["method_options"] = options
         out = type(self)(PolicyConfig.from_dict(data))
         weights = {k: v for k, v in self.state_dict().items() if k != "blocked_view"}
+        if when == "blocked":
+            weights["blocked_view"] = getattr(self, "blocked_view", out.blocked_view)
         out.load_state_dict(weights)
         out.load_normalizer_stats(self.normalizer_stats())
         out.checkpoint_meta = getattr(self, "checkpoint_meta", {})
-        return out.to(self.blocked_view.device).train(self.training)
+        return out.to(next(self.parameters()).device).train(self.training)
+
+    def ungated(self) -> DiffControlPolicy:
+        """This policy with the transition model on every window (`transition_when="always"`,
+        the paper's), the same weights; itself if it is not gated."""
+        if self.options.transition_when == "always":
+            return self
+        return self.with_transition_when("always")
 
     def set_blocked_view(self, frames: torch.Tensor) -> None:
         """Store the blocked view that `transition_when="blocked"` compares frames with: the

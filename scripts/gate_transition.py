@@ -67,21 +67,13 @@ def separation(policy, data: Path, rows: int = 256) -> tuple[float, float]:
     return farthest, nearest
 
 
-def gate(source: Path, out: Path, data: Path, distance: float | None = None) -> Path:
+def gate(source: Path, out: Path, data: Path, distance: float | None = None):
+    """Write the gated copy of `source` to `out`; returns the gated policy."""
     from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_derived_checkpoint
-    from policy.config import PolicyConfig
-    from policy.registry import build_policy
 
     meta = read_checkpoint_config(source)
     trained = load_checkpoint(source, method="diff_control")
-    config = trained.config.to_dict()
-    options = {**config["method_options"], "transition_when": "blocked"}
-    if distance is not None:
-        options["blocked_distance"] = distance
-    config["method_options"] = options
-    policy = build_policy(PolicyConfig.from_dict(config))
-    policy.load_state_dict({**trained.state_dict(), "blocked_view": policy.blocked_view})
-    policy.load_normalizer_stats(trained.normalizer_stats())
+    policy = trained.with_transition_when("blocked", blocked_distance=distance)
     frames = recorded_blocked_frames(data)
     policy.set_blocked_view(frames)
     extra = {
@@ -89,7 +81,8 @@ def gate(source: Path, out: Path, data: Path, distance: float | None = None) -> 
         "gated_from": {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")},
     }
     half = meta.get("weights_dtype") == "float16"
-    return save_derived_checkpoint(source, out, policy, extra, half=half)
+    save_derived_checkpoint(source, out, policy, extra, half=half)
+    return policy
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,13 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.out.resolve() == args.source.resolve():
         p.error("write the copy elsewhere: OUT is the source")
     try:
-        gate(args.source, args.out, args.data, args.blocked_distance)
+        policy = gate(args.source, args.out, args.data, args.blocked_distance)
     except (PolicyError, DatasetError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from policy.checkpoint import load_checkpoint
-
-    policy = load_checkpoint(args.out)
     farthest, nearest = separation(policy, args.data)
     print(f"wrote {args.out} (the transition model of {args.source} only where blocked)")
     print(

@@ -57,21 +57,6 @@ def trained_like_base(seed: int = 1, **kw):
     return policy
 
 
-def with_transition_when(policy, when: str):
-    """A copy of a Diff-Control with `transition_when` set to `when` ("always": the paper's,
-    `DiffControlPolicy.ungated`; "blocked": a blocked view still to be set with
-    `set_blocked_view`). The weights are the policy's."""
-    if when == "always":
-        return policy.ungated()
-    data = policy.config.to_dict()
-    data["method_options"] = {**data["method_options"], "transition_when": when}
-    out = build_policy(PolicyConfig.from_dict(data))
-    weights = {k: v for k, v in policy.state_dict().items() if k != "blocked_view"}
-    out.load_state_dict({**weights, "blocked_view": out.blocked_view})
-    out.load_normalizer_stats(policy.normalizer_stats())
-    return out.eval()
-
-
 def load_script(name: str):
     """The module of scripts/<name>.py (the scripts are not a package)."""
     import importlib.util

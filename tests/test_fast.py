@@ -17,7 +17,7 @@ from policy.checkpoint import load_checkpoint
 from policy.diff_control import DiffControlPolicy
 from policy.errors import ConfigError
 from policy.runner import WindowExecutor
-from tests.policy_helpers import TINY_UNET, tiny_policy, with_transition_when
+from tests.policy_helpers import TINY_UNET, tiny_policy
 
 # Raw action units of the duck task are metres and radians; 1e-4 is far below any effect.
 ATOL = 1e-4
@@ -37,7 +37,7 @@ def shipped():
     (the shipped one uses it only where the camera is blocked, tests/test_gated_transition.py),
     so that these tests compare the transition model's path too."""
     policies = {m: load_checkpoint(checkpoint_dir("duck", m)) for m in fast_methods()}
-    policies["diff_control"] = with_transition_when(policies["diff_control"], "always")
+    policies["diff_control"] = policies["diff_control"].ungated()
     return policies
 
 

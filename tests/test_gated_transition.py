@@ -14,7 +14,7 @@ from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_chec
 from policy.config import PolicyConfig
 from policy.errors import ConfigError
 from policy.registry import build_policy
-from tests.policy_helpers import load_script, with_transition_when
+from tests.policy_helpers import load_script
 
 BACKENDS = ["torch", "onnxruntime"] if fast.onnxruntime_available() else ["torch"]
 BOARD = 0.3  # the synthetic blocked view: a grey frame
@@ -23,12 +23,12 @@ BOARD = 0.3  # the synthetic blocked view: a grey frame
 @pytest.fixture(scope="module")
 def paper():
     """The shipped duck Diff-Control, made to condition on every previous window (the paper)."""
-    return with_transition_when(load_checkpoint(checkpoint_dir("duck", "diff_control")), "always")
+    return load_checkpoint(checkpoint_dir("duck", "diff_control")).ungated()
 
 
 @pytest.fixture(scope="module")
 def gated(paper):
-    policy = with_transition_when(paper, "blocked")
+    policy = paper.with_transition_when("blocked")
     policy.set_blocked_view(torch.full((4, 3, 96, 96), BOARD) + 0.01 * torch.randn(4, 3, 96, 96))
     return policy
 
@@ -77,7 +77,7 @@ def test_the_blocked_view_is_what_the_frames_are_compared_with(gated):
 
 
 def test_a_gate_without_a_blocked_view_or_a_camera_is_refused(paper):
-    empty = with_transition_when(paper, "blocked")
+    empty = paper.with_transition_when("blocked")
     prev = torch.zeros(1, paper.config.window, paper.config.action_dim)
     with pytest.raises(ConfigError, match="holds no blocked view"):
         empty.sample(_obs(False), 1, prev)
@@ -86,7 +86,7 @@ def test_a_gate_without_a_blocked_view_or_a_camera_is_refused(paper):
     with pytest.raises(ConfigError, match="at least one finite"):
         empty.set_blocked_view(torch.full((1, 3, 96, 96), float("nan")))
     with pytest.raises(ConfigError, match="transition_when"):
-        with_transition_when(paper, "sometimes")
+        paper.with_transition_when("sometimes")
     data = paper.config.to_dict()
     data["image_size"] = None
     data["method_options"] = {**data["method_options"], "transition_when": "blocked"}
