@@ -57,17 +57,21 @@ def load_executor(
     seed: int | None = None,
     fast: bool = False,
     replan_every: int | None = None,
+    history: bool = True,
 ):
     """A `policy.runner.WindowExecutor` for the shipped (or given) checkpoint; `fast` samples
     with `policy.fast.make_fast` (the same windows up to float rounding, see docs/bench.md);
-    `replan_every` k executes k actions per window (default: the checkpoint's h).
+    `replan_every` k executes k actions per window (default: the checkpoint's h); `history`
+    False never conditions a window on the previous one.
 
     Raises policy.errors.CheckpointError with the reason when it cannot be loaded.
     """
     from policy.runner import WindowExecutor
 
     policy = load_policy(task, method, device=device, checkpoint=checkpoint)
-    return WindowExecutor(policy, device=device, seed=seed, fast=fast, replan_every=replan_every)
+    return WindowExecutor(
+        policy, device=device, seed=seed, fast=fast, replan_every=replan_every, history=history
+    )
 
 
 def load_policy(task: str, method: str, device: str = "cpu", checkpoint: str | Path | None = None):

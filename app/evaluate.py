@@ -97,6 +97,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "[t - h, t - h + W): the last h actions executed, then the rest of the newest window",
     )
     p.add_argument(
+        "--no-history",
+        action="store_true",
+        help="duck/drum: never condition a window on the previous one, each is sampled as an "
+        "episode's first (the ablation of a method's history: BC-Z LSTM's LSTM, "
+        "Diff-Control's transition model, BID's coherence); for methods that read a history",
+    )
+    p.add_argument(
         "--async",
         dest="asynchronous",
         action="store_true",
@@ -146,6 +153,16 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--replan-every goes with synchronous replanning; drop --async.")
     if args.replan_every is not None and not info.simulated:
         raise CliError(f"--replan-every applies to duck and drum, not {args.task}.")
+    if args.no_history and not info.simulated:
+        raise CliError(f"--no-history applies to duck and drum, not {args.task}.")
+    if args.no_history:
+        from policy.registry import method_spec
+
+        if not method_spec(args.method).uses_history:
+            raise CliError(
+                f"--no-history: {args.method} reads no previous window, so there is no history "
+                "to take away."
+            )
     if args.asynchronous and args.video:
         raise CliError("--video records synchronous episodes; drop --async or --video.")
     request = EvalRequest(
@@ -181,7 +198,9 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         fast=args.fast,
         replan_every=_replan_every(args),
+        history=not args.no_history,
     )
+
     if args.delay_steps is not None and args.delay_steps >= executor.config.window:
         raise CliError(
             f"--delay-steps should be below the window ({executor.config.window} steps): a "
@@ -196,6 +215,8 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.replan_every is not None:
         result["replan_every"] = executor.replan_every
+    if args.no_history:
+        result["history"] = "off"
     if args.fast:
         from policy.fast import sampler_backend
 

@@ -43,6 +43,9 @@ class WindowExecutor:
             path); overrides `fast`.
         replan_every: k, the actions `act` hands back per window, 1 <= k <= h (None: h, the
             checkpoint's execution horizon).
+        history: False never hands the policy its previous window: each window is sampled as
+            an episode's first is (the ablation of a method's history, `diffcontrol eval
+            --no-history`). The executor still keeps the window it executed.
     """
 
     def __init__(
@@ -54,6 +57,7 @@ class WindowExecutor:
         fast: bool = False,
         sampler=None,
         replan_every: int | None = None,
+        history: bool = True,
     ) -> None:
         h = policy.config.execution_horizon
         if replan_every is not None and not 1 <= replan_every <= h:
@@ -62,6 +66,7 @@ class WindowExecutor:
                 f"Got {replan_every}."
             )
         self.replan_every = h if replan_every is None else int(replan_every)
+        self.history = bool(history)
         self.policy = policy.to(device).eval()
         self.device = torch.device(device)
         self.sampler = policy if sampler is None else sampler
@@ -156,7 +161,7 @@ class WindowExecutor:
         prev = self.prev_window if prev_window is None else self._check_window(prev_window)
         batch = self._obs_batch(obs)
         prev_t = None
-        if prev is not None and self.policy.uses_history:
+        if prev is not None and self.policy.uses_history and self.history:
             prev_t = torch.from_numpy(prev)[None].to(self.device)
         kwargs = {}
         steps = self.denoising_steps if denoising_steps is None else denoising_steps

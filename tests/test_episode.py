@@ -481,6 +481,34 @@ def test_eval_fast_and_async_flags(monkeypatch, capsys):
     assert "not cosine" in capsys.readouterr().err
 
 
+def test_eval_no_history_reaches_the_executor_and_is_refused_where_there_is_none(
+    monkeypatch, capsys
+):
+    import app.checkpoints
+    import app.rollout
+    from app.cli import main
+
+    loads = []
+
+    class Loaded:
+        config = arm_policy().config
+
+    def fake_load(*args, **kwargs):
+        loads.append(kwargs)
+        return Loaded()
+
+    monkeypatch.setattr(app.checkpoints, "load_executor", fake_load)
+    monkeypatch.setattr(app.rollout, "evaluate_task", lambda ex, task, request: {})
+    argv = ["eval", "--task", "duck", "--method", "diff_control", "--json"]
+    assert main(argv) == 0 and loads[-1]["history"] is True
+    assert main([*argv, "--no-history"]) == 0 and loads[-1]["history"] is False
+    assert '"history": "off"' in capsys.readouterr().out.splitlines()[-1]
+    assert main(["eval", "--task", "duck", "--method", "image_bc", "--no-history"]) == 2
+    assert "image_bc reads no previous window" in capsys.readouterr().err
+    assert main(["eval", "--task", "cosine", "--method", "diff_control", "--no-history"]) == 2
+    assert "not cosine" in capsys.readouterr().err
+
+
 def test_an_asynchronous_evaluation_reports_its_delay_and_late_windows():
     """Through `evaluate_task` on the duck, the delay given, then measured."""
     import math

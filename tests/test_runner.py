@@ -134,3 +134,23 @@ def test_replanning_every_k_executes_k_and_keeps_the_window_training_pairs_with(
     for bad in (0, 5):
         with pytest.raises(ConfigError, match="between 1 and the execution horizon h = 4"):
             WindowExecutor(dc, replan_every=bad)
+
+
+def test_without_history_no_window_is_conditioned_on_the_previous_one(dc):
+    obs = {"state": np.array([0.0], dtype=np.float32)}
+    lo, hi = np.full((8, 1), -1.0, np.float32), np.full((8, 1), 1.0, np.float32)
+    ex = WindowExecutor(dc, seed=0, history=False)
+    a = ex.sample(obs, 2, prev_window=lo)
+    ex.reset()
+    b = ex.sample(obs, 2, prev_window=hi)
+    ex.reset()
+    np.testing.assert_array_equal(a, b)  # with a history these differ (the test above)
+    np.testing.assert_array_equal(a, ex.sample(obs, 2))  # the episode's first window's draw
+    ex.reset()
+    ex.act(obs)
+    assert ex.prev_window is not None  # the executed window is still kept
+    second = ex.act(obs)
+    ex.reset()
+    ex.act(obs)
+    ex.prev_window = hi  # another history changes nothing
+    np.testing.assert_array_equal(ex.act(obs), second)
