@@ -200,7 +200,6 @@ def run(args: argparse.Namespace) -> int:
         replan_every=_replan_every(args),
         history=not args.no_history,
     )
-
     if args.delay_steps is not None and args.delay_steps >= executor.config.window:
         raise CliError(
             f"--delay-steps should be below the window ({executor.config.window} steps): a "
