@@ -31,6 +31,15 @@ from policy.errors import ConfigError, DatasetError
 BANK_SIZE = 32
 
 
+def evenly_spread(mask: np.ndarray, at_most: int) -> np.ndarray:
+    """Indices of up to `at_most` of the rows where `mask` is True, evenly spread over them
+    (the first and the last included): how the blocked frames are taken from a dataset."""
+    rows = np.flatnonzero(np.asarray(mask).astype(bool).reshape(-1))
+    if len(rows) > at_most:
+        rows = rows[np.linspace(0, len(rows) - 1, at_most).round().astype(int)]
+    return rows
+
+
 def blocked_frames(image: np.ndarray, occluded: np.ndarray, bank_size: int = BANK_SIZE):
     """Up to `bank_size` recorded blocked frames, evenly spread over the dataset.
 
@@ -44,9 +53,7 @@ def blocked_frames(image: np.ndarray, occluded: np.ndarray, bank_size: int = BAN
     occluded = np.asarray(occluded).astype(bool).reshape(-1)
     if len(occluded) != len(image):
         raise DatasetError(f"`occluded` has {len(occluded)} rows but `image` has {len(image)}.")
-    rows = np.flatnonzero(occluded)
-    if len(rows) > bank_size:
-        rows = rows[np.linspace(0, len(rows) - 1, bank_size).round().astype(int)]
+    rows = evenly_spread(occluded, bank_size)
     frames = torch.from_numpy(np.ascontiguousarray(np.asarray(image)[rows]))
     return frames.permute(0, 3, 1, 2).float().div_(255.0)
 

@@ -47,8 +47,10 @@ PICKS = ("medoid", "mean", "coherent", "first")
 
 
 def blocked_with_history(executor, obs, prev_window) -> bool:
-    """Whether a gated Diff-Control would condition this replan on a previous window: it has
-    one and reads the frame as the blocked view."""
+    """Whether a gated Diff-Control conditions this replan on a previous window (its own gate,
+    `DiffControlPolicy.previous_for`: it has one and reads the frame as the blocked view)."""
+    import torch
+
     policy = executor.policy
     if getattr(policy.options, "transition_when", "always") != "blocked":
         raise SystemExit(
@@ -56,7 +58,10 @@ def blocked_with_history(executor, obs, prev_window) -> bool:
             'where blocked (transition_when="blocked"), such as the shipped duck one'
         )
     prev = executor.prev_window if prev_window is None else prev_window
-    return prev is not None and not bool(policy.sees(executor._obs_batch(obs)["image"]).all())
+    if prev is None:
+        return False
+    prev_t = torch.as_tensor(prev)[None]
+    return policy.previous_for(executor._obs_batch(obs), prev_t) is not None
 
 
 def execute_medoids(samples: int, pick: str = "medoid", blocked_only: bool = False) -> None:

@@ -28,17 +28,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 def recorded_blocked_frames(data: Path):
     """(K, 3, H, H) float in [0, 1]: up to `BANK_SIZE` blocked frames of the dataset, evenly
     spread over its `data/occluded` rows (`policy.augment.blocked_frames`)."""
-    from policy.augment import BANK_SIZE, blocked_frames
+    from policy.augment import BANK_SIZE, blocked_frames, evenly_spread
     from scenes.dataset import DatasetError, open_dataset
 
     group = open_dataset(data)
     if "data/occluded" not in group:
         raise DatasetError(f"{data} records no blocked frames (no data/occluded).")
-    rows = np.flatnonzero(np.asarray(group["data/occluded"][:]).astype(bool))
+    # only these rows' images are read, not the whole dataset's
+    rows = evenly_spread(group["data/occluded"][:], BANK_SIZE)
     if len(rows) == 0:
         raise DatasetError(f"{data} has no blocked frames: collect it with --occlusion-fraction.")
-    if len(rows) > BANK_SIZE:
-        rows = rows[np.linspace(0, len(rows) - 1, BANK_SIZE).round().astype(int)]
     image = np.asarray(group["data/image"].get_orthogonal_selection((rows,)))
     return blocked_frames(image, np.ones(len(image), bool))
 
@@ -49,19 +48,18 @@ def separation(policy, data: Path, rows: int = 256) -> tuple[float, float]:
     up to `rows` clear ones, each taken evenly over the dataset (NaN where there are none)."""
     import torch
 
+    from policy.augment import evenly_spread
     from scenes.dataset import open_dataset
 
     group = open_dataset(data)
     occluded = np.asarray(group["data/occluded"][:]).astype(bool)
 
     def distances(pick: np.ndarray) -> torch.Tensor:
-        if len(pick) > rows:
-            pick = pick[np.linspace(0, len(pick) - 1, rows).round().astype(int)]
         image = np.asarray(group["data/image"].get_orthogonal_selection((pick,)))
         frames = torch.from_numpy(image).permute(0, 3, 1, 2).float() / 255.0
         return (frames - policy.blocked_view.float()).abs().mean(dim=(1, 2, 3))
 
-    blocked, clear = np.flatnonzero(occluded), np.flatnonzero(~occluded)
+    blocked, clear = evenly_spread(occluded, rows), evenly_spread(~occluded, rows)
     farthest = float(distances(blocked).max()) if len(blocked) else float("nan")
     nearest = float(distances(clear).min()) if len(clear) else float("nan")
     return farthest, nearest

@@ -67,7 +67,8 @@ def _executor(prev=None, gated_sees=None):
         action_normalizer=norm,
         options=options,
         config=SimpleNamespace(execution_horizon=2),
-        sees=lambda image: np.array([gated_sees]),
+        # the gate: the previous window where the frame is blocked, none where it sees
+        previous_for=lambda obs, prev: None if gated_sees else prev,
     )
     return SimpleNamespace(policy=policy, prev_window=prev, _obs_batch=lambda obs: {"image": 0})
 
