@@ -94,14 +94,23 @@ def save_derived_checkpoint(
     out: str | Path,
     policy: Policy,
     extra: dict[str, Any],
-    half: bool,
+    half: bool | None = None,
+    record: str | None = None,
 ) -> Path:
     """Write `policy`, made from the checkpoint at `source`, as a checkpoint at `out` that keeps
     what the source says of itself (its config.json's keys, training steps, data fingerprint)
     with `extra` added, and a copy of its training log. For scripts that rewrite a trained
-    checkpoint (scripts/halve_checkpoint.py, scripts/gate_transition.py)."""
+    checkpoint (scripts/halve_checkpoint.py, gate_transition.py, scale_transition.py).
+
+    `half`: float16 weights (None: as the source's). `record`: a config key under which the
+    source's path and weights digest are written (merged with `extra[record]`, if any)."""
     source, out = Path(source), Path(out)
     meta = read_checkpoint_config(source)
+    if half is None:
+        half = meta.get("weights_dtype") == "float16"
+    if record is not None:
+        origin = {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")}
+        extra = {**extra, record: {**origin, **extra.get(record, {})}}
     save_checkpoint(
         out,
         policy,

@@ -67,19 +67,14 @@ def separation(policy, data: Path, rows: int = 256) -> tuple[float, float]:
 
 def gate(source: Path, out: Path, data: Path, distance: float | None = None):
     """Write the gated copy of `source` to `out`; returns the gated policy."""
-    from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_derived_checkpoint
+    from policy.checkpoint import load_checkpoint, save_derived_checkpoint
 
-    meta = read_checkpoint_config(source)
     trained = load_checkpoint(source, method="diff_control")
     policy = trained.with_transition_when("blocked", blocked_distance=distance)
     frames = recorded_blocked_frames(data)
     policy.set_blocked_view(frames)
-    extra = {
-        "blocked_view": {"frames": len(frames), "from": str(data)},
-        "gated_from": {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")},
-    }
-    half = meta.get("weights_dtype") == "float16"
-    save_derived_checkpoint(source, out, policy, extra, half=half)
+    extra = {"blocked_view": {"frames": len(frames), "from": str(data)}}
+    save_derived_checkpoint(source, out, policy, extra, record="gated_from")
     return policy
 
 

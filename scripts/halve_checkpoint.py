@@ -24,12 +24,11 @@ def halve(source: Path, out: Path) -> Path:
     from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_derived_checkpoint
 
     meta = read_checkpoint_config(source)
-    extra = {
-        "halved_from": {"checkpoint": str(source), "weights_sha256": meta.get("weights_sha256")}
-    }
+    extra = {}
     if isinstance(meta.get("train_config"), dict):
         extra["train_config"] = {**meta["train_config"], "half_weights": True}
-    return save_derived_checkpoint(source, out, load_checkpoint(source), extra, half=True)
+    policy = load_checkpoint(source)
+    return save_derived_checkpoint(source, out, policy, extra, half=True, record="halved_from")
 
 
 def main(argv: list[str] | None = None) -> int:

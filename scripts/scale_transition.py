@@ -51,20 +51,12 @@ def scale_transition(policy, scale: float) -> int:
 
 def write_scaled(source: Path, out: Path, scale: float):
     """Write the scaled copy of `source` to `out`; returns the scaled policy."""
-    from policy.checkpoint import load_checkpoint, read_checkpoint_config, save_derived_checkpoint
+    from policy.checkpoint import load_checkpoint, save_derived_checkpoint
 
-    meta = read_checkpoint_config(source)
     policy = load_checkpoint(source, method="diff_control")
     scale_transition(policy, scale)
-    extra = {
-        "transition_scaled": {
-            "scale": scale,
-            "checkpoint": str(source),
-            "weights_sha256": meta.get("weights_sha256"),
-        }
-    }
-    half = meta.get("weights_dtype") == "float16"
-    save_derived_checkpoint(source, out, policy, extra, half=half)
+    extra = {"transition_scaled": {"scale": scale}}
+    save_derived_checkpoint(source, out, policy, extra, record="transition_scaled")
     return policy
 
 

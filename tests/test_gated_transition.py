@@ -126,6 +126,9 @@ def test_the_gate_script_writes_the_shipped_weights_with_the_datas_blocked_view(
     meta = read_checkpoint_config(out)
     assert meta["config"]["method_options"]["transition_when"] == "blocked"
     assert meta["blocked_view"]["from"] == data and meta["blocked_view"]["frames"] >= 1
+    source_meta = read_checkpoint_config(source)
+    assert meta["gated_from"]["weights_sha256"] == source_meta["weights_sha256"]
+    assert meta["weights_dtype"] == source_meta["weights_dtype"]
     policy, shipped = load_checkpoint(out), load_checkpoint(source)
     weights = shipped.state_dict()
     for key, value in policy.state_dict().items():

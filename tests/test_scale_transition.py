@@ -69,6 +69,9 @@ def test_the_script_writes_a_checkpoint_that_samples_the_scaled_policy(script, t
     assert "scaled by 1.5" in capsys.readouterr().out
     meta = read_checkpoint_config(tmp_path / "out")
     assert meta["transition_scaled"]["scale"] == 1.5
+    source_meta = read_checkpoint_config(tmp_path / "src")
+    assert meta["transition_scaled"]["weights_sha256"] == source_meta["weights_sha256"]
+    assert meta["weights_dtype"] == source_meta["weights_dtype"]  # the source's, not rounded
     assert meta["training_steps"] == 7 and meta["dataset_fingerprint"] == "abc"
     written = load_checkpoint(tmp_path / "out").eval()
     expected = _trained_diff_control()
