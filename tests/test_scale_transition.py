@@ -47,8 +47,8 @@ def test_the_residuals_are_scaled_and_zero_leaves_the_base(script):
     for scale in (0.0, 0.5, 2.0):
         scaled = _trained_diff_control()
         assert script.scale_transition(scaled, scale) > 0
-        # the residuals enter the base linearly only at the last layer, so the noise is not
-        # linear in the scale; what is exact is the residuals themselves and the scale-0 case
+        # the predicted noise is not linear in the scale (the residuals go on through the
+        # base's decoder); what is exact is the residuals themselves, and S = 0 (below)
         obs = scaled.encode_obs({"state": batch["state"]})
         cond = scaled.unet.condition(torch.full((4,), 3), obs)
         prev = scaled.action_normalizer.normalize(batch["prev_action"])
