@@ -359,6 +359,27 @@ class DiffControlPolicy(DiffusionPolicy):
         return self.transition(sample, prev_norm, cond)
 
 
+def _sample_as_gated(
+    policy: DiffControlPolicy,
+    obs: dict[str, torch.Tensor],
+    prev: torch.Tensor,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """(B, W, A): one window per row, as the policy samples it in its loop. A gated policy
+    (`transition_when="blocked"`) samples a batch's clear rows with its base alone and its
+    blocked rows with the previous window, each part from the same generator in turn."""
+    if policy.options.transition_when != "blocked":
+        return policy.sample(obs, prev_action=prev, generator=generator)[:, 0]
+    sees = policy.sees(obs["image"])
+    out = torch.empty(prev.shape, dtype=prev.dtype, device=prev.device)
+    for rows, previous in ((sees, None), (~sees, prev)):
+        if rows.any():
+            part = {k: v[rows] for k, v in obs.items()}
+            prev_part = None if previous is None else previous[rows]
+            out[rows] = policy.sample(part, prev_action=prev_part, generator=generator)[:, 0]
+    return out
+
+
 @torch.no_grad()
 def own_previous_windows(
     policy: DiffControlPolicy,
@@ -405,7 +426,7 @@ def own_previous_windows(
             obs = {k: v.to(device) for k, v in batch.items() if k not in ("action",)}
             prev = obs.pop("prev_action")
             noise = torch.Generator().manual_seed(seed * 1_000_003 + i)
-            sampled = policy.sample(obs, prev_action=prev, generator=noise)[:, 0].cpu()
+            sampled = _sample_as_gated(policy, obs, prev, noise).cpu()
             out[chunk] = torch.where(inside[:, None, None], sampled, recorded)
             if progress is not None:
                 progress(min(i + batch_size, len(dataset)))

@@ -180,3 +180,21 @@ def test_the_bench_times_the_transition_models_path_of_a_gated_diff_control(pape
     for key, value in paper.state_dict().items():
         assert torch.equal(value, timed.state_dict()[key]), key
     assert paper.ungated() is paper
+
+
+def test_own_previous_windows_sample_a_mixed_batch_as_the_gated_loop_does(gated):
+    """`--own-prev-from` a gated Diff-Control: a batch of training positions mixes clear and
+    blocked frames, and each row gets the window the gated policy samples there (its base alone
+    where the frame sees, the previous window where blocked), not a refusal."""
+    from policy.diff_control import _sample_as_gated
+
+    clear, blocked = _obs(False, seed=1, batch=2), _obs(True, seed=2, batch=2)
+    order = torch.tensor([0, 2, 1, 3])  # clear, blocked, clear, blocked
+    mixed = {k: torch.cat([clear[k], blocked[k]])[order] for k in clear}
+    prev = 0.5 + 0.1 * torch.randn(4, gated.config.window, gated.config.action_dim)
+    got = _sample_as_gated(gated, mixed, prev, torch.Generator().manual_seed(7))
+    g = torch.Generator().manual_seed(7)  # the clear part first, then the blocked part
+    want_clear = gated.sample(clear, 1, None, generator=g)[:, 0]
+    want_blocked = gated.sample(blocked, 1, prev[[1, 3]], generator=g)
+    torch.testing.assert_close(got[[0, 2]], want_clear)
+    torch.testing.assert_close(got[[1, 3]], want_blocked[:, 0])
