@@ -75,6 +75,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "records it (Diff-Control on a --base defaults to the base's)",
     )
     p.add_argument(
+        "--target-weight",
+        type=float,
+        metavar="W",
+        help="diffusion_policy (or diff_control's first stage): weight of an auxiliary loss "
+        "in which a linear head on the image features regresses where the duck is, on the "
+        "frames that see (default: the preset's, 0, Chi et al.'s training; docs/baselines.md)",
+    )
+    p.add_argument(
         "--prev-noise",
         type=float,
         metavar="STD",
@@ -265,6 +273,16 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(
             f"--blind-transition-prob should be in [0, 1). Got {args.blind_transition_prob}."
         )
+    if args.target_weight is not None:
+        if args.method not in ("diffusion_policy", "diff_control"):
+            raise CliError("--target-weight applies to --method diffusion_policy or diff_control.")
+        if args.method == "diff_control" and args.base:
+            raise CliError(
+                "--target-weight trains a base: with --base the base is already trained (pass "
+                "it when training the base, or drop --base)."
+            )
+        if not 0 <= args.target_weight < float("inf"):
+            raise CliError(f"--target-weight should be a number >= 0. Got {args.target_weight}.")
     if args.prev_noise is not None and args.method != "diff_control":
         raise CliError("--prev-noise only applies to --method diff_control.")
     if args.prev_noise is not None and not 0 <= args.prev_noise < 1:
@@ -305,6 +323,13 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.window is not None or args.execution_horizon is not None:
         config, dataset = _with_windows(config, dataset, args.window, args.execution_horizon)
+    if args.target_weight is not None:
+        if task(args.task).simulated and getattr(dataset, "target_pos", None) is None:
+            raise CliError("--target-weight needs a dataset with the duck's position (target_pos).")
+        if config.image_size is None:
+            raise CliError("--target-weight needs a task with a camera (duck or drum).")
+        options = dataclasses.replace(config.method_options, target_weight=args.target_weight)
+        config = dataclasses.replace(config, method_options=options)
     # What the training windows were prepared with for a blocked camera (config.json).
     augment = dataset.augment
     data_meta = {"occlusion_augment": augment.describe() if augment is not None else None}
@@ -449,11 +474,17 @@ def _start_diffusion_from(policy, directory: str, task_name: str) -> dict:
     the normalisers are this run's data's); refuses one of another architecture."""
     source = _load_source(directory, "diffusion_policy", task_name)
     theirs, mine = source.state_dict(), policy.state_dict()
+    # a target head (--target-weight) that DIR has not starts fresh; the rest must match
+    fresh = {k for k in mine if k.startswith("target_head.") and k not in theirs}
+    theirs = {**theirs, **{k: mine[k] for k in fresh}}
     if not _same_shapes(theirs, mine):
         raise CliError(f"--init-from: {directory} is a Diffusion Policy of another architecture.")
     keep = {k: v for k, v in mine.items() if "normalizer" in k}  # fitted on this run's data
     policy.load_state_dict({**theirs, **keep})
-    return _source_meta(source, directory, policy)
+    meta = _source_meta(source, directory, policy)
+    if fresh:
+        meta["fresh_target_head"] = True
+    return meta
 
 
 def _start_from(policy, directory: str, task_name: str, transition_only: bool = False) -> dict:
@@ -474,13 +505,18 @@ def _start_from(policy, directory: str, task_name: str, transition_only: bool = 
     theirs = {k: v for k, v in theirs.items() if k != "blocked_view"}
     if "blocked_view" in mine:
         theirs["blocked_view"] = mine["blocked_view"]
-    if not _same_shapes(theirs, mine):
-        raise CliError(f"--init-from: {directory} is a Diff-Control of another architecture.")
     frozen = {name for name, p in policy.named_parameters() if not p.requires_grad}
     if transition_only:  # --base's frozen weights and normalisers stay; the rest is DIR's
         trainable = {name for name, p in policy.named_parameters() if p.requires_grad}
+        if not _same_shapes({k: theirs[k] for k in trainable if k in theirs},
+                            {k: mine[k] for k in trainable}):  # fmt: skip
+            raise CliError(
+                f"--init-from: {directory}'s transition model is of another architecture."
+            )
         policy.load_state_dict({**mine, **{k: theirs[k] for k in trainable}})
         return {**_source_meta(source, directory, policy), "transition_only": True}
+    if not _same_shapes(theirs, mine):
+        raise CliError(f"--init-from: {directory} is a Diff-Control of another architecture.")
     differ = [k for k in frozen if not torch.allclose(theirs[k], mine[k], rtol=1e-3, atol=1e-5)]
     if differ:
         raise CliError(

@@ -103,6 +103,33 @@ class Policy(nn.Module, ABC):
         if self.config.state_dim > 0:
             self.state_normalizer.set_stats(stats["state"]["min"], stats["state"]["max"])
 
+    def normalize_position(self, xyz: torch.Tensor) -> torch.Tensor:
+        """(B, 3) metres -> normalised with the action's x, y, z statistics (the actions are
+        end-effector positions in the same world frame), for auxiliary position losses."""
+        return self.action_normalizer.normalize(self._pad_position(xyz))[:, :3]
+
+    def unnormalize_position(self, xyz: torch.Tensor) -> torch.Tensor:
+        return self.action_normalizer.unnormalize(self._pad_position(xyz))[:, :3]
+
+    def _pad_position(self, xyz: torch.Tensor) -> torch.Tensor:
+        """(B, 3) -> (B, A), so the action normaliser can be used on positions."""
+        rest = xyz.new_zeros(xyz.shape[0], self.config.action_dim - 3)
+        return torch.cat([xyz, rest], dim=-1)
+
+    def position_labels(self, batch: dict[str, torch.Tensor], key: str, batch_size: int):
+        """``batch[key]`` (B, 3) metres, checked and normalised (`normalize_position`); None
+        when the batch has no such labels."""
+        if key not in batch:
+            return None
+        value = batch[key]
+        if tuple(value.shape) != (batch_size, 3):
+            raise ConfigError(
+                f"{key!r} should have shape ({batch_size}, 3). Got {tuple(value.shape)}."
+            )
+        if not torch.isfinite(value).all():
+            raise ConfigError(f"{key!r} contains NaN or infinite values.")
+        return self.normalize_position(value.float())
+
     # ---- the surface ------------------------------------------------------------------
     @abstractmethod
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:

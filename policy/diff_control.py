@@ -294,6 +294,9 @@ class DiffControlPolicy(DiffusionPolicy):
     def trainable_parameters(self) -> list[torch.nn.Parameter]:
         return list(self.transition.parameters())
 
+    #: the base's target head, if any, is frozen with its encoder in stage two
+    trains_target_head = False
+
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         if self.training:
             batch = blind_rows(batch, self.options.blind_transition_prob)

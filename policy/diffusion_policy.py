@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
+from torch import nn
 
 from policy.base import Policy
 from policy.config import PolicyConfig, options_from_dict
@@ -34,14 +35,26 @@ class DiffusionOptions:
         sampler: "ddim" (fast, deterministic given the start noise) or "ddpm".
         inference_steps: denoising steps at inference for DDIM; DDPM uses the full schedule
             unless this is smaller.
+        target_weight: weight of an auxiliary loss that asks the image features to tell
+            where the task's target is: a linear head reads the encoder's image feature and
+            regresses ``batch["target_pos"]`` (the duck, normalised as the actions' x, y, z),
+            MSE over the frames that see (``occluded`` False). ModAttn supervises its
+            position slots the same way; 0 (the default, Chi et al.'s training) adds no head.
+            Needs a camera. Diff-Control's stage two keeps its base's head frozen and adds no
+            such loss.
     """
 
     unet: UNetOptions = field(default_factory=UNetOptions)
     num_train_timesteps: int = 100
     sampler: str = "ddim"
     inference_steps: int = 10
+    target_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        if isinstance(self.target_weight, bool) or not 0 <= self.target_weight < float("inf"):
+            raise ConfigError(
+                f"`target_weight` should be a number >= 0. Got target_weight={self.target_weight!r}."
+            )
         if isinstance(self.unet, dict):
             self.unet = options_from_dict(UNetOptions, self.unet, "unet")
         if self.sampler not in SAMPLERS:
@@ -76,6 +89,11 @@ class DiffusionPolicy(Policy):
             config.action_dim, self.obs_encoder.out_dim, self.unet_options
         )
         self.train_scheduler = self._scheduler("ddpm")
+        self.target_head = None
+        if self.options.target_weight > 0:
+            if config.image_size is None:
+                raise ConfigError("`target_weight` needs a camera image (image_size).")
+            self.target_head = nn.Linear(config.image_features, 3)
 
     # ---- schedule ---------------------------------------------------------------------
     def _scheduler(self, sampler: str) -> DDPMScheduler | DDIMScheduler:
@@ -122,7 +140,25 @@ class DiffusionPolicy(Policy):
         control = self.control(sample, cond, prev_norm)
         return self.unet(sample, timestep, obs_feature, control, cond=cond)
 
+    def image_part(self, feature: torch.Tensor) -> torch.Tensor:
+        """The image part (B, image_features) of `encode_obs`'s features."""
+        start = self.config.state_dim
+        return feature[:, start : start + self.config.image_features]
+
+    @torch.no_grad()
+    def predict_target(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, 3) metres: where the auxiliary head reads the target in each frame."""
+        if self.target_head is None:
+            raise ConfigError("This policy has no target head (trained with target_weight 0).")
+        self.check_batch(obs, need_action=False)
+        read = self.target_head(self.image_part(self.encode_obs(obs)))
+        return self.unnormalize_position(read)
+
     # ---- training ---------------------------------------------------------------------
+    #: whether `compute_loss` adds the target head's loss (Diff-Control's stage two, whose
+    #: encoder and head are frozen, does not)
+    trains_target_head = True
+
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         b = self.check_batch(batch, need_action=True)
         actions = self.action_normalizer.normalize(batch["action"])
@@ -131,7 +167,25 @@ class DiffusionPolicy(Policy):
         noise = torch.randn_like(actions)
         steps = torch.randint(0, self.options.num_train_timesteps, (b,), device=actions.device)
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
-        return F.mse_loss(self.predict_noise(noisy, steps, feature, prev), noise)
+        loss = F.mse_loss(self.predict_noise(noisy, steps, feature, prev), noise)
+        if self.target_head is not None and self.trains_target_head:
+            loss = loss + self.options.target_weight * self.target_loss(batch, feature, b)
+        return loss
+
+    def target_loss(self, batch: dict[str, torch.Tensor], feature: torch.Tensor, b: int):
+        """MSE of the target head over the batch's frames that see (normalised units)."""
+        labels = self.position_labels(batch, "target_pos", b)
+        if labels is None:
+            raise ConfigError(
+                "`target_weight` needs batches with `target_pos` labels (the duck's position)."
+            )
+        read = self.target_head(self.image_part(feature))
+        sees = torch.ones(b, device=read.device)
+        if "occluded" in batch:
+            sees = (~batch["occluded"].bool()).float().to(read.device)
+        # a batch of blocked frames only still enters the graph (zero weight), for DDP
+        per_frame = ((read - labels) ** 2).mean(-1)
+        return (per_frame * sees).sum() / sees.sum().clamp(min=1.0)
 
     # ---- inference --------------------------------------------------------------------
     @torch.no_grad()

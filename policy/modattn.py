@@ -221,18 +221,6 @@ class ModAttnPolicy(Policy):
         out["attention"] = weights
         return out
 
-    def _normalize_position(self, xyz: torch.Tensor) -> torch.Tensor:
-        """(B, 3) metres -> normalised with the action's x, y, z statistics."""
-        return self.action_normalizer.normalize(self._pad(xyz))[:, :3]
-
-    def _unnormalize_position(self, xyz: torch.Tensor) -> torch.Tensor:
-        return self.action_normalizer.unnormalize(self._pad(xyz))[:, :3]
-
-    def _pad(self, xyz: torch.Tensor) -> torch.Tensor:
-        """(B, 3) -> (B, A), so the action normaliser can be used on positions."""
-        rest = xyz.new_zeros(xyz.shape[0], self.config.action_dim - 3)
-        return torch.cat([xyz, rest], dim=-1)
-
     # ---- the surface ----------------------------------------------------------------
     def loss_terms(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Each loss term (unweighted): "action" always; "target", "ee", "displacement" only
@@ -240,15 +228,9 @@ class ModAttnPolicy(Policy):
         batch_size = self.check_batch(batch, need_action=True)
         labels = {}
         for key in ("target_pos", "ee_pos"):
-            if key in batch:
-                value = batch[key]
-                if tuple(value.shape) != (batch_size, 3):
-                    raise ConfigError(
-                        f"{key!r} should have shape ({batch_size}, 3). Got {tuple(value.shape)}."
-                    )
-                if not torch.isfinite(value).all():
-                    raise ConfigError(f"{key!r} contains NaN or infinite values.")
-                labels[key] = self._normalize_position(value.float())
+            value = self.position_labels(batch, key, batch_size)
+            if value is not None:
+                labels[key] = value
         out = self.forward_modules(batch)
         target = self.action_normalizer.normalize(batch["action"].float())
         terms = {"action": F.huber_loss(out["action"], target, delta=self.options.huber_delta)}

@@ -740,3 +740,39 @@ def test_train_paraphrase_weight_pairs_phrasings_of_one_count(tmp_path, capsys, 
         ([*dc, *pair[:2], "-1", "--resample-phrasings"], "should be 0 or more"),
     ]
     _each_refused_in_one_line(bad, tmp_path, capsys)
+
+
+def test_train_target_weight_gives_the_base_a_target_head_and_stage_two_builds_on_it(
+    tmp_path, capsys
+):
+    """--target-weight W: the Diffusion Policy trains a target head (a fine-tune of one
+    without starts it fresh), config.json records W, and a transition model without such a
+    head goes onto that base with --init-transition-only. Bad uses are refused in one line."""
+    from app import cli
+    from policy.checkpoint import load_checkpoint, read_checkpoint_config
+
+    train = _tiny_drum(tmp_path)
+    dp = [*train, "--method", "diffusion_policy"]
+    assert cli.main([*dp, "--out", str(tmp_path / "dp")]) == 0
+    dc = [*train, "--method", "diff_control", "--base", str(tmp_path / "dp")]
+    assert cli.main([*dc, "--out", str(tmp_path / "dc")]) == 0
+    aux = [*dp, "--target-weight", "0.5", "--init-from", str(tmp_path / "dp")]
+    assert cli.main([*aux, "--out", str(tmp_path / "aux")]) == 0
+    base = load_checkpoint(tmp_path / "aux")
+    assert base.options.target_weight == 0.5 and base.target_head is not None
+    assert read_checkpoint_config(tmp_path / "aux")["init_from"]["fresh_target_head"] is True
+    assert load_checkpoint(tmp_path / "dp").target_head is None
+    on_aux = [*train, "--method", "diff_control", "--base", str(tmp_path / "aux")]
+    ft = [*on_aux, "--init-from", str(tmp_path / "dc"), "--init-transition-only"]
+    assert cli.main([*ft, "--out", str(tmp_path / "dc_aux")]) == 0
+    policy = load_checkpoint(tmp_path / "dc_aux")
+    assert torch.equal(policy.target_head.weight, base.target_head.weight)
+    capsys.readouterr()
+    bad = [
+        ([*train, "--method", "image_bc", "--target-weight", "1"],
+         "diffusion_policy or diff_control"),
+        ([*dc, "--target-weight", "1"], "with --base the base is already trained"),
+        ([*dp, "--target-weight", "-1"], "should be a number >= 0"),
+        ([*dp, "--target-weight", "nan"], "should be a number >= 0"),
+    ]  # fmt: skip
+    _each_refused_in_one_line(bad, tmp_path, capsys)
