@@ -111,8 +111,8 @@ def test_training_the_head_teaches_the_image_features_where_the_target_is() -> N
     after = (policy.predict_target(obs) - batch["target_pos"]).norm(dim=-1).mean()
     assert policy.predict_target(obs).shape == (6, 3)
     assert after < 0.5 * before
-    moved = [not torch.equal(a, b) for a, b in zip(encoder_before, policy.obs_encoder.vision.parameters())]  # fmt: skip
-    assert all(moved)
+    encoder_after = list(policy.obs_encoder.vision.parameters())
+    assert all(not torch.equal(a, b) for a, b in zip(encoder_before, encoder_after, strict=True))
 
 
 def test_diff_controls_stage_two_keeps_the_bases_head_frozen_and_adds_no_loss() -> None:
