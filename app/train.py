@@ -79,8 +79,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         metavar="W",
         help="diffusion_policy (or diff_control's first stage): weight of an auxiliary loss "
-        "in which a linear head on the image features regresses where the duck is, on the "
-        "frames that see (default: the preset's, 0, Chi et al.'s training; docs/baselines.md)",
+        "in which a linear head on the image features regresses where the task's target is "
+        "(the data's target_pos: the duck, the drum), on the frames that see (default 0, "
+        "Chi et al.'s training; docs/baselines.md)",
     )
     p.add_argument(
         "--prev-noise",
@@ -325,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
         config, dataset = _with_windows(config, dataset, args.window, args.execution_horizon)
     if args.target_weight is not None:
         if task(args.task).simulated and getattr(dataset, "target_pos", None) is None:
-            raise CliError("--target-weight needs a dataset with the duck's position (target_pos).")
+            raise CliError("--target-weight needs a dataset with the target's position (target_pos).")
         if config.image_size is None:
             raise CliError("--target-weight needs a task with a camera (duck or drum).")
         options = dataclasses.replace(config.method_options, target_weight=args.target_weight)
