@@ -326,7 +326,9 @@ def run(args: argparse.Namespace) -> int:
         config, dataset = _with_windows(config, dataset, args.window, args.execution_horizon)
     if args.target_weight is not None:
         if task(args.task).simulated and getattr(dataset, "target_pos", None) is None:
-            raise CliError("--target-weight needs a dataset with the target's position (target_pos).")
+            raise CliError(
+                "--target-weight needs a dataset with the target's position (target_pos)."
+            )
         if config.image_size is None:
             raise CliError("--target-weight needs a task with a camera (duck or drum).")
         options = dataclasses.replace(config.method_options, target_weight=args.target_weight)
