@@ -282,8 +282,6 @@ def run(args: argparse.Namespace) -> int:
                 "--target-weight trains a base: with --base the base is already trained (pass "
                 "it when training the base, or drop --base)."
             )
-        if not 0 <= args.target_weight < float("inf"):
-            raise CliError(f"--target-weight should be a number >= 0. Got {args.target_weight}.")
     if args.prev_noise is not None and args.method != "diff_control":
         raise CliError("--prev-noise only applies to --method diff_control.")
     if args.prev_noise is not None and not 0 <= args.prev_noise < 1:
@@ -324,13 +322,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.window is not None or args.execution_horizon is not None:
         config, dataset = _with_windows(config, dataset, args.window, args.execution_horizon)
-    if args.target_weight is not None:
-        if task(args.task).simulated and getattr(dataset, "target_pos", None) is None:
-            raise CliError(
-                "--target-weight needs a dataset with the target's position (target_pos)."
-            )
-        if config.image_size is None:
-            raise CliError("--target-weight needs a task with a camera (duck or drum).")
+    if args.target_weight is not None:  # DiffusionOptions checks the value, the policy the camera
         options = dataclasses.replace(config.method_options, target_weight=args.target_weight)
         config = dataclasses.replace(config, method_options=options)
     # What the training windows were prepared with for a blocked camera (config.json).

@@ -140,18 +140,13 @@ class DiffusionPolicy(Policy):
         control = self.control(sample, cond, prev_norm)
         return self.unet(sample, timestep, obs_feature, control, cond=cond)
 
-    def image_part(self, feature: torch.Tensor) -> torch.Tensor:
-        """The image part (B, image_features) of `encode_obs`'s features."""
-        start = self.config.state_dim
-        return feature[:, start : start + self.config.image_features]
-
     @torch.no_grad()
     def predict_target(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, 3) metres: where the auxiliary head reads the target in each frame."""
         if self.target_head is None:
             raise ConfigError("This policy has no target head (trained with target_weight 0).")
         self.check_batch(obs, need_action=False)
-        read = self.target_head(self.image_part(self.encode_obs(obs)))
+        read = self.target_head(self.obs_encoder.image_part(self.encode_obs(obs)))
         return self.unnormalize_position(read)
 
     # ---- training ---------------------------------------------------------------------
@@ -179,7 +174,7 @@ class DiffusionPolicy(Policy):
             raise ConfigError(
                 "`target_weight` needs batches with `target_pos` labels (the duck's position)."
             )
-        read = self.target_head(self.image_part(feature))
+        read = self.target_head(self.obs_encoder.image_part(feature))
         sees = torch.ones(b, device=read.device)
         if "occluded" in batch:
             sees = (~batch["occluded"].bool()).float().to(read.device)

@@ -36,6 +36,11 @@ class ObservationEncoder(nn.Module):
             self.lang = nn.Linear(config.lang_dim, config.lang_features)
             self.out_dim += config.lang_features
 
+    def image_part(self, feature: torch.Tensor) -> torch.Tensor:
+        """The image part (B, image_features) of `forward`'s features (state comes first)."""
+        start = self.config.state_dim
+        return feature[:, start : start + self.config.image_features]
+
     def forward(
         self, obs: dict[str, torch.Tensor], state_norm: torch.Tensor | None
     ) -> torch.Tensor:

@@ -1037,7 +1037,7 @@ def _f(v) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from scenes.experts import BLOCKED_VIEWS
+    from scenes.experts import BLOCKED_VIEWS, LOOK_AHEAD_S
 
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
@@ -1077,7 +1077,7 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=None,
         metavar="S",
-        help="expert: aim S seconds ahead along the duck's velocity (default 0.3)",
+        help=f"expert: aim S seconds ahead along the duck's velocity (default {LOOK_AHEAD_S})",
     )
     r.add_argument("--json", action="store_true")
     s = sub.add_parser("samples", help="N windows from one observation: how many per side")

@@ -24,17 +24,20 @@ from pathlib import Path
 
 import numpy as np
 
-REPLAN_EVERY = 8  # the duck policies' execution horizon h
-
 
 class PerceptionError(Exception):
     """A bad input, reported in one line."""
 
 
-def replan_frames(path: str, every: int = REPLAN_EVERY, limit: int | None = None, seed: int = 0):
+def replan_frames(path: str, every: int | None = None, limit: int | None = None, seed: int = 0):
     """(images (N, H, W, 3) uint8, ee_pose (N, 7), duck_xy (N, 2)) of the clear frames at
-    control steps 0, every, 2 x every, ... of each episode of the zarr dataset at `path`."""
+    control steps 0, every, 2 x every, ... of each episode of the zarr dataset at `path`
+    (default: the duck's execution horizon h, where a policy replans)."""
     import zarr
+
+    from scenes import task_config
+
+    every = task_config("duck").execution_horizon if every is None else every
 
     if not Path(path).exists():
         raise PerceptionError(f"No dataset at {path} (make one with `diffcontrol collect`).")

@@ -70,7 +70,7 @@ def test_the_head_adds_its_weighted_mse_over_the_frames_that_see() -> None:
     expected = 2.0 * policy.target_loss(batch, feature, 6)
     torch.testing.assert_close(_loss(policy, batch) - _loss(plain, batch), expected)
     # by hand: the head's reading against the normalised label, on the unblocked rows only
-    read = policy.target_head(policy.image_part(feature))
+    read = policy.target_head(policy.obs_encoder.image_part(feature))
     label = policy.normalize_position(batch["target_pos"])
     sees = ~batch["occluded"]
     by_hand = ((read - label) ** 2).mean(-1)[sees].mean()

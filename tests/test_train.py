@@ -774,5 +774,7 @@ def test_train_target_weight_gives_the_base_a_target_head_and_stage_two_builds_o
         ([*dc, "--target-weight", "1"], "with --base the base is already trained"),
         ([*dp, "--target-weight", "-1"], "should be a number >= 0"),
         ([*dp, "--target-weight", "nan"], "should be a number >= 0"),
+        (["train", "--task", "cosine", "--method", "diffusion_policy", "--steps", "1",
+          "--no-progress", "--target-weight", "1"], "needs a camera"),
     ]  # fmt: skip
     _each_refused_in_one_line(bad, tmp_path, capsys)
